@@ -45,14 +45,14 @@ class _DenseGATv2Logits(torch.autograd.Function):
         negative_slope: float,
         chunk: int,
     ) -> Tensor:
-        G, n, H, _ = xr.shape
+        G, n, H, C = xr.shape
         logits = xr.new_empty(G, n, n, H)
         for g0 in range(0, G, chunk):
             g1 = min(G, g0 + chunk)
             a = None if attr is None else attr[g0:g1]
-            s = _preactivation(xr[g0:g1], xl[g0:g1], a, w_edge)
-            s = F.leaky_relu_(s, negative_slope)
-            torch.sum(s.mul_(att), dim=-1, out=logits[g0:g1])
+            s = F.leaky_relu_(_preactivation(xr[g0:g1], xl[g0:g1], a, w_edge), negative_slope)
+            # Per-head dot product with `att` as a batched mat-vec: one read of the chunk.
+            logits[g0:g1] = torch.einsum("mhc,hc->mh", s.view(-1, H, C), att).view(g1 - g0, n, n, H)
         ctx.save_for_backward(xr, xl, attr, w_edge, att)
         ctx.negative_slope = negative_slope
         ctx.chunk = chunk
@@ -64,7 +64,7 @@ class _DenseGATv2Logits(torch.autograd.Function):
         xr, xl, attr, w_edge, att = ctx.saved_tensors
         slope, chunk = ctx.negative_slope, ctx.chunk
         need_xr, need_xl, need_attr, need_w, need_att = ctx.needs_input_grad[:5]
-        G = xr.size(0)
+        G, _, H, C = xr.shape
         d_xr = torch.empty_like(xr) if need_xr else None
         d_xl = torch.empty_like(xl) if need_xl else None
         d_attr = torch.empty_like(attr) if need_attr and attr is not None else None
@@ -74,13 +74,12 @@ class _DenseGATv2Logits(torch.autograd.Function):
             g1 = min(G, g0 + chunk)
             a = None if attr is None else attr[g0:g1]
             s = _preactivation(xr[g0:g1], xl[g0:g1], a, w_edge)
-            gl = grad[g0:g1].unsqueeze(-1)  # [g, i, j, H, 1]
-            positive = s > 0
+            gl = grad[g0:g1]  # [g, i, j, H]
             if d_att is not None:
-                act = torch.where(positive, s, s * slope)
-                d_att += (act.mul_(gl)).sum(dim=(0, 1, 2))
-            # ds = grad * att * LeakyReLU'(s), computed in place over the chunk.
-            ds = torch.where(positive, gl, gl * slope).mul_(att)
+                act = F.leaky_relu(s, slope).view(-1, H, C)
+                d_att += torch.einsum("mh,mhc->hc", gl.reshape(-1, H), act)
+            # ds = LeakyReLU'(s) * grad * att: one broadcast product, one fused backward op.
+            ds = torch.ops.aten.leaky_relu_backward(gl.unsqueeze(-1) * att, s, slope, False)
             if d_xr is not None:
                 torch.sum(ds, dim=2, out=d_xr[g0:g1])
             if d_xl is not None:

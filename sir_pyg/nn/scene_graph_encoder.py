@@ -197,10 +197,12 @@ class SceneGraphEncoder(nn.Module):
         ):
             if value < 1:
                 raise ValueError(f"`{name}` must be >= 1, got {value}")
+        if out_channels is not None and out_channels < 1:
+            raise ValueError(f"`out_channels` must be None or >= 1, got {out_channels}")
         self.in_channels = in_channels
         self.goal_channels = goal_channels
         self.hidden_channels = hidden_channels
-        self.out_channels = out_channels or hidden_channels
+        self.out_channels = hidden_channels if out_channels is None else out_channels
         self.variant = variant
         self.k = k
         self.histogram_weight = histogram_weight
@@ -366,6 +368,17 @@ class SceneGraphEncoder(nn.Module):
         check_shape("goal", goal, (num_graphs, self.goal_channels))
         check_finite("x", x)
         check_finite("goal", goal)
+        # Checked here, before the node mask indexes its weights with it (an index past the
+        # last node would otherwise surface as an IndexError, not a ValueError).
+        if edge_index.dtype != torch.long:
+            raise ValueError(f"`edge_index` must be a long tensor, got {edge_index.dtype}")
+        check_shape("edge_index", edge_index, (2, None))
+        if not tracing() and edge_index.numel() > 0:
+            lo, hi = int(edge_index.min()), int(edge_index.max())
+            if lo < 0 or hi >= x.size(0):
+                raise ValueError(
+                    f"`edge_index` refers to nodes outside [0, {x.size(0)}): min {lo}, max {hi}"
+                )
         if k is not None:
             if k.dtype != torch.long:
                 raise ValueError(f"`k` must be a long tensor, got {k.dtype}")

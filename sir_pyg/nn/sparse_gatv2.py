@@ -8,8 +8,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 from torch_geometric.nn import GATv2Conv, MessagePassing
-from torch_geometric.typing import SparseTensor
-from torch_geometric.utils import is_torch_sparse_tensor, scatter
+from torch_geometric.typing import SparseTensor, torch_sparse
+from torch_geometric.utils import add_self_loops, is_torch_sparse_tensor, remove_self_loops, scatter
+from torch_geometric.utils.sparse import set_sparse_value
 
 from sir_pyg.nn._validation import check_finite, check_range, tracing
 from sir_pyg.nn.dense_gatv2_logits import dense_gatv2_logits
@@ -163,7 +164,8 @@ class SparseGATv2(GATv2Conv):
         Args:
             x: node features ``[N, F]`` or a bipartite pair.
             edge_index: ``[2, E]`` long (source row, target row); a ``SparseTensor`` or
-                torch sparse adjacency is passed to GATv2Conv unchanged (no edge weights).
+                torch sparse adjacency is handled exactly as GATv2Conv handles it (its
+                values are ignored; no edge weights).
             edge_attr: ``[E, D]`` or ``[E]`` edge features. (default: ``None``)
             edge_weight: ``[E]`` non-negative finite weights. (default: ``None``)
             return_attention_weights: also return ``(edge_index, alpha)``. (default: ``None``)
@@ -172,29 +174,15 @@ class SparseGATv2(GATv2Conv):
             if edge_weight is not None:
                 raise ValueError(
                     "`edge_weight` needs `edge_index` as a [2, E] tensor, not a sparse "
-                    "adjacency (put the weights into the adjacency's values instead)"
+                    "adjacency (a sparse adjacency's values are ignored, as in GATv2Conv; "
+                    "convert it with torch_geometric.utils.to_edge_index)"
                 )
             self.last_path = "pyg"
-            return super().forward(x, edge_index, edge_attr, return_attention_weights)
+            return self._adjacency_forward(x, edge_index, edge_attr, return_attention_weights)
 
-        x_src = x if isinstance(x, Tensor) else x[0]
         self._check_inputs(x, edge_index, edge_attr, edge_weight)
         H, C = self.heads, self.out_channels
-
-        res: Tensor | None = None
-        if isinstance(x, Tensor):
-            if self.res is not None:
-                res = self.res(x)
-            x_l = self.lin_l(x).view(-1, H, C)
-            x_r = x_l if self.share_weights else self.lin_r(x).view(-1, H, C)
-        else:
-            x_dst = x[1]
-            if x_dst is None:
-                raise ValueError("bipartite `x` needs target features: got x[1] = None")
-            if self.res is not None:
-                res = self.res(x_dst)
-            x_l = self.lin_l(x_src).view(-1, H, C)
-            x_r = self.lin_r(x_dst).view(-1, H, C)
+        x_l, x_r, res = self._project(x)
 
         if edge_attr is not None and edge_attr.dim() == 1:
             edge_attr = edge_attr.view(-1, 1)
@@ -238,6 +226,76 @@ class SparseGATv2(GATv2Conv):
         return out
 
     # ------------------------------------------------------------------------------------
+    def _project(
+        self, x: Tensor | tuple[Tensor, Tensor | None]
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Source/target projections ``[N, H, C]`` and the residual term (or ``None``)."""
+        H, C = self.heads, self.out_channels
+        res: Tensor | None = None
+        if isinstance(x, Tensor):
+            if self.res is not None:
+                res = self.res(x)
+            x_l = self.lin_l(x).view(-1, H, C)
+            x_r = x_l if self.share_weights else self.lin_r(x).view(-1, H, C)
+        else:
+            x_dst = x[1]
+            if x_dst is None:
+                raise ValueError("bipartite `x` needs target features: got x[1] = None")
+            if self.res is not None:
+                res = self.res(x_dst)
+            x_l = self.lin_l(x[0]).view(-1, H, C)
+            x_r = self.lin_r(x_dst).view(-1, H, C)
+        return x_l, x_r, res
+
+    def _adjacency_forward(
+        self,
+        x: Tensor | tuple[Tensor, Tensor | None],
+        adj: Tensor | SparseTensor,
+        edge_attr: Tensor | None,
+        return_attention_weights: bool | None,
+    ) -> Any:
+        """GATv2Conv's computation for a ``SparseTensor`` / torch sparse adjacency.
+
+        ``GATv2Conv.forward`` itself cannot be reused: it calls ``edge_updater`` without the
+        ``edge_weight`` and ``keep`` arguments that this class's generated updater requires.
+        Self loops are handled exactly as in GATv2Conv; every weight is 1.
+        """
+        H, C = self.heads, self.out_channels
+        x_l, x_r, res = self._project(x)
+        if self.add_self_loops:
+            if isinstance(adj, SparseTensor):
+                if self.edge_dim is not None:
+                    raise NotImplementedError(
+                        "The usage of 'edge_attr' and 'add_self_loops' simultaneously is "
+                        "currently not yet supported for 'edge_index' in a 'SparseTensor' form"
+                    )
+                adj = torch_sparse.set_diag(adj)
+            else:
+                num_nodes = min(x_l.size(0), x_r.size(0))
+                adj, edge_attr = remove_self_loops(adj, edge_attr)
+                adj, edge_attr = add_self_loops(
+                    adj, edge_attr, fill_value=self.fill_value, num_nodes=num_nodes
+                )
+        nnz = adj.nnz() if isinstance(adj, SparseTensor) else adj._nnz()
+        keep = torch.ones(nnz, dtype=torch.bool, device=x_l.device)
+        # Explicit ones: with `None`, PyG's collect would use the adjacency's values as
+        # weights (GATv2Conv ignores them; `add_self_loops` may even fill them with 0).
+        ones = x_l.new_ones(nnz)
+        alpha = self.edge_updater(
+            adj, x=(x_l, x_r), edge_attr=edge_attr, edge_weight=ones, keep=keep
+        )
+        out = self.propagate(adj, x=(x_l, x_r), alpha=alpha)
+        out = out.reshape(-1, H * C) if self.concat else out.mean(dim=1)
+        if res is not None:
+            out = out + res
+        if self.bias is not None:
+            out = out + self.bias
+        if return_attention_weights:
+            if isinstance(adj, SparseTensor):
+                return out, adj.set_value(alpha, layout="coo")
+            return out, (set_sparse_value(adj, alpha), alpha)
+        return out
+
     def _check_inputs(
         self,
         x: Tensor | tuple[Tensor, Tensor | None],
@@ -288,6 +346,8 @@ class SparseGATv2(GATv2Conv):
         """Self-loop features from the kept (positive-weight, non-loop) incoming edges."""
         fill = self.fill_value
         shape = (num_nodes, edge_attr.size(1))
+        if fill is None:  # as torch_geometric.utils.add_self_loops: all-ones features
+            return edge_attr.new_ones(shape)
         if isinstance(fill, (int, float)):
             return edge_attr.new_full(shape, float(fill))
         if isinstance(fill, Tensor):
