@@ -15,6 +15,7 @@ from torch_geometric.utils.sparse import set_sparse_value
 from sir_pyg.nn._validation import check_finite, check_range, tracing
 from sir_pyg.nn.dense_gatv2_logits import dense_gatv2_logits
 from sir_pyg.nn.fully_connected import DenseBucket, FullyConnectedLayout, fully_connected_layout
+from sir_pyg.nn.fused_gatv2 import fused_gatv2_aggregate, fused_gatv2_logits
 
 _REDUCE_FILLS = ("add", "sum", "mean", "min", "max", "mul")
 
@@ -187,14 +188,9 @@ class SparseGATv2(GATv2Conv):
         if edge_attr is not None and edge_attr.dim() == 1:
             edge_attr = edge_attr.view(-1, 1)
 
+        message_passing = self._needs_message_passing()
         layout: FullyConnectedLayout | None = None
-        if (
-            self.fast_path
-            and isinstance(x, Tensor)
-            and not tracing()
-            and not self._message_forward_hooks
-            and not self._message_forward_pre_hooks
-        ):
+        if self.fast_path and isinstance(x, Tensor) and not message_passing:
             layout = fully_connected_layout(edge_index, x.size(0), self.bucket_multiple)
 
         if layout is not None:
@@ -204,16 +200,25 @@ class SparseGATv2(GATv2Conv):
             )
             full_index = self._with_loops(edge_index, x_l.size(0))
         else:
-            self.last_path = "sparse"
             full_index, full_attr, full_weight, keep = self._prepare_edges(
                 edge_index, edge_attr, edge_weight, min(x_l.size(0), x_r.size(0))
             )
-            # edge_updater_type: (x: PairTensor, edge_attr: OptTensor, edge_weight: OptTensor, keep: Tensor)  # noqa: E501
-            alpha = self.edge_updater(
-                full_index, x=(x_l, x_r), edge_attr=full_attr, edge_weight=full_weight, keep=keep
-            )
-            # propagate_type: (x: PairTensor, alpha: Tensor)
-            out = self.propagate(full_index, x=(x_l, x_r), alpha=alpha)
+            if message_passing:
+                self.last_path = "message_passing"
+                # edge_updater_type: (x: PairTensor, edge_attr: OptTensor, edge_weight: OptTensor, keep: Tensor)  # noqa: E501
+                alpha = self.edge_updater(
+                    full_index,
+                    x=(x_l, x_r),
+                    edge_attr=full_attr,
+                    edge_weight=full_weight,
+                    keep=keep,
+                )
+                # propagate_type: (x: PairTensor, alpha: Tensor)
+                out = self.propagate(full_index, x=(x_l, x_r), alpha=alpha)
+            else:
+                self.last_path = "sparse"
+                alpha = self._fused_alpha(x_l, x_r, full_index, full_attr, full_weight, keep)
+                out = fused_gatv2_aggregate(alpha, x_l, full_index, x_r.size(0))
 
         out = out.reshape(-1, H * C) if self.concat else out.mean(dim=1)
         if res is not None:
@@ -226,6 +231,49 @@ class SparseGATv2(GATv2Conv):
         return out
 
     # ------------------------------------------------------------------------------------
+    def _needs_message_passing(self) -> bool:
+        """Use PyG's ``edge_updater``/``propagate`` (with its hooks, explain mode and
+        templates) instead of the fused kernels: while compiling (static graph, inductor
+        fuses by itself), with hooks registered (e.g. ``AttentionExplainer``), in explain
+        mode, or with decomposed layers."""
+        return bool(
+            tracing()
+            or self.explain
+            or self.decomposed_layers > 1
+            or self._propagate_forward_pre_hooks
+            or self._propagate_forward_hooks
+            or self._message_forward_pre_hooks
+            or self._message_forward_hooks
+            or self._aggregate_forward_pre_hooks
+            or self._aggregate_forward_hooks
+            or self._edge_update_forward_pre_hooks
+            or self._edge_update_forward_hooks
+        )
+
+    def _fused_alpha(
+        self,
+        x_l: Tensor,
+        x_r: Tensor,
+        edge_index: Tensor,
+        edge_attr: Tensor | None,
+        edge_weight: Tensor | None,
+        keep: Tensor,
+    ) -> Tensor:
+        """``edge_update`` computed by the fused kernel: ``w · masked softmax(logits)``."""
+        H, C = self.heads, self.out_channels
+        w_edge = None
+        if edge_attr is not None:
+            assert self.lin_edge is not None
+            w_edge = self.lin_edge.weight.t().reshape(edge_attr.size(1), H, C)
+        logits = fused_gatv2_logits(
+            x_r, x_l, edge_index, self.att.view(H, C), self.negative_slope, edge_attr, w_edge
+        )
+        alpha = masked_softmax(logits, keep, edge_index[1], x_r.size(0))
+        alpha = F.dropout(alpha, p=self.dropout, training=self.training)
+        if edge_weight is not None:
+            alpha = alpha * edge_weight.view(-1, 1)
+        return alpha
+
     def _project(
         self, x: Tensor | tuple[Tensor, Tensor | None]
     ) -> tuple[Tensor, Tensor, Tensor | None]:

@@ -775,7 +775,7 @@ def test_compile_fullgraph_eager_backend_matches_eager() -> None:
     assert layer.last_path == "dense"
     compiled = torch.compile(layer, fullgraph=True, backend="eager")
     got = compiled(x, ei, ea, w)
-    assert layer.last_path == "sparse"  # detection needs host syncs: skipped while tracing
+    assert layer.last_path == "message_passing"  # no host syncs while tracing
     torch.testing.assert_close(got, eager, atol=1e-5, rtol=1e-5)
     _, (got_ei, got_alpha) = compiled(x, ei, ea, w, return_attention_weights=True)
     _, (want_ei, want_alpha) = layer(x, ei, ea, w, return_attention_weights=True)
@@ -842,7 +842,7 @@ def test_attention_explainer() -> None:
         )
         explanation = explainer(x, ei, index=2)
         masks[conv.__name__] = explanation.edge_mask
-    assert "sparse" in paths  # hooks registered: the message-passing path with its alpha
+    assert "message_passing" in paths  # hooks registered: PyG propagate with its alpha
     mask = masks["SparseGATv2"]
     assert mask.shape == (ei.size(1),)
     assert bool(torch.isfinite(mask).all()) and bool((mask >= 0).all()) and bool((mask > 0).any())
