@@ -155,7 +155,8 @@ def _table(results: dict[str, dict]) -> str:
             else:
                 ratio = f", ×{r['graphs_per_s'] / base:.2f}" if base and i != "pyg" else ""
                 cells.append(f"{r['graphs_per_s']:.1f}/s{ratio} ({r['peak_rss_gb']:.2f} GB)")
-        lines.append(f"| {c.replace('x', ' × ')} | " + " | ".join(cells) + " |")
+        sizes, batch = c.rsplit("x", 1)
+        lines.append(f"| {sizes} × {batch} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -182,6 +183,7 @@ def main() -> None:
     parser.add_argument("--timeout", type=float, default=300.0, help="seconds per pair")
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--fresh", action="store_true", help="ignore earlier results in --out")
+    parser.add_argument("--table-only", action="store_true", help="print the table of --out")
     args = parser.parse_args()
     configs = args.configs or (QUICK if args.quick else list(CONFIGS))
 
@@ -189,6 +191,8 @@ def main() -> None:
     if args.out.exists() and not args.fresh:
         results = json.loads(args.out.read_text()).get("results", {})
     args.out.parent.mkdir(parents=True, exist_ok=True)
+    if args.table_only:
+        configs = []
     for config in configs:
         for impl in args.impls:
             key = f"{impl}|{config}"

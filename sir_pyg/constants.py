@@ -39,3 +39,23 @@ HISTOGRAM_BINS = 10
 HISTOGRAM_SIGMA = 0.05
 HISTOGRAM_WEIGHT = 0.1
 ACTION_CHUNK = 10
+
+# --- observation contract and demo HDF5 layout (sir_pyg/data/observation.py) ------------
+# robomimic / RoboCasa v0.2 layout: data/demo_N/{actions, states, obs/<camera>_<suffix>},
+# attribute `ep_meta` (JSON) per demo with at least `lang`.
+HDF5_DATA = "data"
+HDF5_DEMO_PREFIX = "demo_"
+HDF5_ACTIONS = "actions"
+HDF5_STATES = "states"
+HDF5_OBS = "obs"
+HDF5_EP_META = "ep_meta"
+EP_META_LANG = "lang"  # instruction string (RoboCasa's key)
+EP_META_TASK = "task"
+EP_META_RELEVANT = "relevant"  # list of instruction-relevant instance names
+EP_META_ID_TO_NAME = "id_to_name"  # {"<id>": "<instance name>"} for segmentation ids
+OBS_RGB_SUFFIX = "_image"  # RoboCasa's RGB key suffix
+OBS_DEPTH_SUFFIX = "_depth"
+OBS_SEGMENTATION_SUFFIX = "_segmentation_instance"
+OBS_INTRINSICS_SUFFIX = "_intrinsics"
+OBS_EXTRINSICS_SUFFIX = "_extrinsics"
+OBS_PROPRIO = "robot0_proprio"

@@ -56,14 +56,24 @@ class SparseGATv2(GATv2Conv):
     which keeps shapes static for :func:`torch.compile`; they stay in the returned
     attention with coefficient 0.
 
-    **Fast path.** When :obj:`x` is one tensor and :obj:`edge_index` is a batch of fully
-    connected graphs (detected exactly, see
-    :func:`~sir_pyg.nn.fully_connected.fully_connected_layout`), the layer computes the
-    same result in dense form per size bucket: batched matrix products instead of
-    gathers and scatters over :math:`|\mathcal{E}|` rows. It is skipped while
-    :func:`torch.compile` traces (detection needs host syncs) and while message hooks
-    (e.g. PyG's :class:`~torch_geometric.explain.algorithm.AttentionExplainer`) are
-    registered, so those always see the message-passing path with its :obj:`alpha`.
+    **Paths** (:attr:`last_path` records which one ran; all agree to 1e-5 in values and
+    gradients):
+
+    - ``"dense"``: :obj:`x` is one tensor and :obj:`edge_index` a batch of fully connected
+      graphs (detected exactly, see
+      :func:`~sir_pyg.nn.fully_connected.fully_connected_layout`). Graphs are grouped by
+      size; logits come from :func:`~sir_pyg.nn.dense_gatv2_logits.dense_gatv2_logits`
+      (chunked, recomputed in backward) and aggregation is a batched matrix product.
+    - ``"sparse"``: any other graph. :mod:`~sir_pyg.nn.fused_gatv2` computes logits and
+      aggregation over chunks of edges, so no :math:`(|\mathcal{E}|, H, C)` tensor is kept
+      for backward.
+    - ``"message_passing"``: PyG's own ``edge_updater``/``propagate`` with :obj:`alpha`
+      passed to :meth:`message`. Used while :func:`torch.compile` traces (no host syncs,
+      zero graph breaks), while any propagate/message/aggregate/edge-update hook is
+      registered (PyG's :class:`~torch_geometric.explain.algorithm.AttentionExplainer`
+      reads :obj:`alpha` there), in explain mode, and with ``decomposed_layers > 1``.
+
+    The fused paths are first-order differentiable (no double backward).
 
     Args:
         in_channels (int or tuple): Size of each input sample, or ``-1`` (lazy). A tuple

@@ -1,0 +1,1 @@
+"""Observations, scene-graph transforms and demo datasets."""

@@ -1,0 +1,203 @@
+"""The observation contract: what one control step of any environment hands to sir_pyg.
+
+Simulators (the embedded robosuite suite, the RoboCasa adapter) and dataset readers produce
+:class:`Observation` objects; the scene-graph transforms consume them. Everything is numpy so
+environments need not import torch. :func:`validate_observation` is the one place the
+contract is checked; each violation raises :class:`ObservationError` naming the camera,
+the field, the expected and the actual value.
+
+Conventions:
+
+- images are top row first (the OpenCV convention; flip MuJoCo's bottom-up renders);
+- ``depth`` is metric (metres along the camera's optical axis, i.e. z-depth, not ray
+  length); ``0``, negative or non-finite values mark invalid pixels only when
+  :func:`validate_observation` is told to allow them (``allow_invalid_depth``);
+- ``segmentation`` holds instance ids; ``0`` is background (no node), every other id that
+  appears must be in ``id_to_name``;
+- ``intrinsics`` is the 3×3 pinhole matrix ``K`` of the image as stored (after flipping);
+- ``extrinsics`` is the 4×4 camera-to-world transform in the OpenCV camera frame
+  (x right, y down, z forward): a pixel ``(u, v)`` with depth ``d`` is at
+  ``X_world = T[:3, :3] @ (d · K⁻¹ [u, v, 1]ᵀ) + T[:3, 3]``. MuJoCo/OpenGL cameras look
+  down −z with y up: multiply their camera-to-world rotation by ``diag(1, −1, −1)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sir_pyg import constants as c
+
+
+class ObservationError(ValueError):
+    """An observation that breaks the contract (the message names camera and field)."""
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """One camera's images at one step.
+
+    Attributes:
+        rgb: ``[H, W, 3]`` uint8, top row first.
+        depth: ``[H, W]`` float32 metric z-depth in metres.
+        segmentation: ``[H, W]`` integer instance ids (0 = background).
+        intrinsics: ``[3, 3]`` float pinhole matrix ``K``.
+        extrinsics: ``[4, 4]`` float camera-to-world transform (OpenCV camera frame).
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    segmentation: np.ndarray
+    intrinsics: np.ndarray
+    extrinsics: np.ndarray
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """``(H, W)``."""
+        return int(self.rgb.shape[0]), int(self.rgb.shape[1])
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One control step: cameras, the id→name table, and the task's language.
+
+    Attributes:
+        cameras: camera name → :class:`CameraFrame` (at least one).
+        id_to_name: instance id (> 0) → instance name, shared by all cameras of the frame.
+        instruction: the language instruction, e.g. ``"lift the red cube"``.
+        task: the task name, e.g. ``"lift"``.
+        relevant: instance names relevant to the instruction (robot, gripper and the
+            objects it names); feeds ``relevant``/``k`` of the scene graph.
+        proprio: optional ``[P]`` float proprioception (joint/eef state).
+    """
+
+    cameras: Mapping[str, CameraFrame]
+    id_to_name: Mapping[int, str]
+    instruction: str
+    task: str
+    relevant: frozenset[str]
+    proprio: np.ndarray | None = field(default=None)
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        return tuple(self.cameras)
+
+
+def _fail(where: str, message: str) -> None:
+    raise ObservationError(f"{where}: {message}" if where else message)
+
+
+def validate_observation(
+    obs: Observation,
+    where: str = "",
+    allow_invalid_depth: bool = False,
+) -> Observation:
+    """Check ``obs`` against the contract and return it unchanged.
+
+    Args:
+        obs: the observation.
+        where: prefix for error messages (e.g. ``"demos.hdf5 demo_3 step 12"``).
+        allow_invalid_depth: accept ``0``/negative/non-finite depth (treated as missing by
+            the point-cloud transform) instead of raising. (default: ``False``)
+
+    Raises:
+        ObservationError: naming the camera and field that break the contract.
+    """
+    if not isinstance(obs, Observation):
+        _fail(where, f"expected an Observation, got {type(obs).__name__}")
+    if not obs.cameras:
+        _fail(where, "the observation has no camera")
+    if not isinstance(obs.instruction, str) or not obs.instruction.strip():
+        _fail(where, f"`instruction` must be a non-empty string, got {obs.instruction!r}")
+    if not isinstance(obs.task, str) or not obs.task:
+        _fail(where, f"`task` must be a non-empty string, got {obs.task!r}")
+    for key, name in obs.id_to_name.items():
+        if not isinstance(key, (int, np.integer)) or key <= 0:
+            _fail(where, f"`id_to_name` keys must be instance ids > 0, got {key!r}")
+        if not isinstance(name, str) or not name:
+            _fail(where, f"`id_to_name[{key}]` must be a non-empty name, got {name!r}")
+    names = set(obs.id_to_name.values())
+    missing = sorted(set(obs.relevant) - names)
+    if missing:
+        _fail(where, f"`relevant` names {missing} are not in `id_to_name`")
+    if not obs.relevant:
+        _fail(where, f"instruction {obs.instruction!r} has no relevant instance")
+    known = np.array(sorted(int(k) for k in obs.id_to_name), dtype=np.int64)
+    for cam, frame in obs.cameras.items():
+        _validate_frame(f"{where} camera {cam!r}".strip(), frame, known, allow_invalid_depth)
+    if obs.proprio is not None:
+        p = np.asarray(obs.proprio)
+        if p.ndim != 1 or not np.issubdtype(p.dtype, np.floating) or not np.isfinite(p).all():
+            _fail(where, f"`proprio` must be a finite 1-D float array, got {p.dtype} {p.shape}")
+    return obs
+
+
+def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid: bool) -> None:
+    rgb, depth, seg = f.rgb, f.depth, f.segmentation
+    if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
+        _fail(where, f"`rgb` must be [H, W, 3], got {getattr(rgb, 'shape', type(rgb))}")
+    if rgb.dtype != np.uint8:
+        _fail(where, f"`rgb` must be uint8, got {rgb.dtype}")
+    hw = rgb.shape[:2]
+    if not isinstance(depth, np.ndarray) or depth.shape != hw:
+        _fail(where, f"`depth` must be {list(hw)} like `rgb`, got {getattr(depth, 'shape', None)}")
+    if depth.dtype != np.float32:
+        _fail(where, f"`depth` must be float32 metres, got {depth.dtype}")
+    if not allow_invalid:
+        bad = ~np.isfinite(depth) | (depth <= 0)
+        if bad.any():
+            v, u = np.argwhere(bad)[0]
+            _fail(
+                where,
+                f"`depth` has {int(bad.sum())} invalid pixel(s) (<= 0 or non-finite), "
+                f"first at (row {v}, col {u}) = {depth[v, u]}",
+            )
+    if not isinstance(seg, np.ndarray) or seg.shape != hw:
+        _fail(
+            where,
+            f"`segmentation` must be {list(hw)} like `rgb`, got {getattr(seg, 'shape', None)}",
+        )
+    if not np.issubdtype(seg.dtype, np.integer):
+        _fail(where, f"`segmentation` must hold integer ids, got {seg.dtype}")
+    ids = np.unique(seg)
+    ids = ids[ids != 0]
+    if (ids < 0).any():
+        _fail(where, f"`segmentation` has negative ids {ids[ids < 0][:5].tolist()}")
+    unknown = np.setdiff1d(ids, known)
+    if unknown.size:
+        _fail(where, f"`segmentation` ids {unknown[:10].tolist()} are missing from `id_to_name`")
+    k = np.asarray(f.intrinsics)
+    if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
+        _fail(
+            where,
+            f"`intrinsics` must be a finite 3×3 K with positive focal lengths, got {k.tolist()}",
+        )
+    t = np.asarray(f.extrinsics)
+    if t.shape != (4, 4) or not np.isfinite(t).all():
+        _fail(
+            where, f"`extrinsics` must be a finite 4×4 camera-to-world matrix, got shape {t.shape}"
+        )
+    rot = t[:3, :3]
+    if (
+        not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4)
+        or not math.isclose(float(np.linalg.det(rot)), 1.0, abs_tol=1e-4)
+        or not np.allclose(t[3], [0, 0, 0, 1], atol=1e-6)
+    ):
+        _fail(
+            where, "`extrinsics` must be a rigid transform (orthonormal rotation, last row 0 0 0 1)"
+        )
+
+
+#: HDF5 observation keys of one camera (robomimic layout: ``obs/<camera>_<suffix>``).
+def camera_keys(camera: str) -> dict[str, str]:
+    """The ``obs/`` dataset names of one camera in the demo HDF5 files."""
+    return {
+        "rgb": f"{camera}{c.OBS_RGB_SUFFIX}",
+        "depth": f"{camera}{c.OBS_DEPTH_SUFFIX}",
+        "segmentation": f"{camera}{c.OBS_SEGMENTATION_SUFFIX}",
+        "intrinsics": f"{camera}{c.OBS_INTRINSICS_SUFFIX}",
+        "extrinsics": f"{camera}{c.OBS_EXTRINSICS_SUFFIX}",
+    }
