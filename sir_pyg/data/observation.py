@@ -162,13 +162,16 @@ def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid
         )
     if not np.issubdtype(seg.dtype, np.integer):
         _fail(where, f"`segmentation` must hold integer ids, got {seg.dtype}")
-    ids = np.unique(seg)
-    ids = ids[ids != 0]
-    if (ids < 0).any():
-        _fail(where, f"`segmentation` has negative ids {ids[ids < 0][:5].tolist()}")
-    unknown = np.setdiff1d(ids, known)
-    if unknown.size:
-        _fail(where, f"`segmentation` ids {unknown[:10].tolist()} are missing from `id_to_name`")
+    if int(seg.min(initial=0)) < 0:
+        _fail(where, f"`segmentation` has negative ids, min {int(seg.min())}")
+    top = int(seg.max(initial=0))
+    lut = np.zeros(max(top, int(known.max(initial=0))) + 1, dtype=bool)
+    lut[0] = True
+    lut[known] = True
+    unknown = ~lut[seg]
+    if unknown.any():
+        bad = np.unique(seg[unknown])[:10].tolist()
+        _fail(where, f"`segmentation` ids {bad} are missing from `id_to_name`")
     k = np.asarray(f.intrinsics)
     if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
         _fail(

@@ -1,0 +1,860 @@
+"""Reader and writer for robomimic-layout demo HDF5 files (the RoboCasa v0.2 layout).
+
+Layout (keys from :mod:`sir_pyg.constants`)::
+
+    data/                                  attrs: env_args (JSON, optional), total
+      demo_N/                              attrs: ep_meta (JSON), num_samples
+        actions                [T, Da]     float32
+        states                 [T, S]      float64 (optional when written by DemoWriter)
+        obs/<camera>_image     [T, H, W, 3] uint8, one chunk per step
+        obs/<camera>_depth     [T, H, W]   float32 metres, one chunk per step
+        obs/<camera>_segmentation_instance [T, H, W] int32, one chunk per step
+        obs/<camera>_intrinsics [T, 3, 3]  float64
+        obs/<camera>_extrinsics [T, 4, 4]  float64 camera-to-world (OpenCV frame)
+        obs/robot0_proprio     [T, P]      float (optional)
+
+``ep_meta`` holds at least ``lang`` (the instruction, RoboCasa's key) and, in files written
+here, ``task``, ``relevant`` (list of instance names) and ``id_to_name``
+(``{"<id>": name}``). RoboCasa's own files carry only ``<camera>_image``: their depth and
+instance segmentation must be re-rendered from ``states`` (:meth:`DemoReader.observation`
+says so; :meth:`DemoReader.has_scene_graph_keys` tells beforehand).
+
+Crash safety: :class:`DemoWriter` writes each demo under ``data/_tmp_demo_N``, renames it to
+``demo_N`` and flushes only once it is complete, and deletes leftover ``_tmp_*`` groups when it
+opens a file. Readers never list ``_tmp_*`` groups, so a killed collector leaves no half demo
+that readers see. (HDF5 is not journaled: a kill *during* a metadata flush can still damage the
+file; the flush happens once per demo, so that window is short.)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any
+
+import h5py
+import numpy as np
+
+from sir_pyg import constants as c
+from sir_pyg.data.observation import (
+    CameraFrame,
+    Observation,
+    ObservationError,
+    camera_keys,
+    validate_observation,
+)
+
+__all__ = [
+    "DemoFileError",
+    "DemoReader",
+    "DemoWriter",
+    "EpisodeMeta",
+]
+
+#: Prefix of the group a demo is written under until it is complete.
+TMP_PREFIX = "_tmp_"
+#: Compression filters accepted by :class:`DemoWriter`.
+COMPRESSIONS = ("lzf", "gzip", None)
+#: ``ep_meta`` keys written by :class:`DemoWriter` that ``extra_meta`` may not override.
+RESERVED_META = (c.EP_META_LANG, c.EP_META_TASK, c.EP_META_RELEVANT, c.EP_META_ID_TO_NAME)
+#: Attribute names of the robomimic layout.
+ATTR_ENV_ARGS = "env_args"
+ATTR_TOTAL = "total"
+ATTR_NUM_SAMPLES = "num_samples"
+
+_DEMO_RE = re.compile(rf"^{re.escape(c.HDF5_DEMO_PREFIX)}(\d+)$")
+_FIELDS = ("rgb", "depth", "segmentation", "intrinsics", "extrinsics")
+_DTYPES: dict[str, np.dtype[Any]] = {
+    "rgb": np.dtype(np.uint8),
+    "depth": np.dtype(np.float32),
+    "segmentation": np.dtype(np.int32),
+    "intrinsics": np.dtype(np.float64),
+    "extrinsics": np.dtype(np.float64),
+}
+_PER_STEP_CHUNKED = ("rgb", "depth", "segmentation")
+
+
+class DemoFileError(KeyError, ValueError):
+    """A demo file that lacks a key or holds a malformed one.
+
+    The message names the file, the demo and the key. Subclasses both :class:`KeyError`
+    (missing keys) and :class:`ValueError` (malformed values).
+    """
+
+    def __str__(self) -> str:
+        # KeyError.__str__ would repr() the message (adding quotes); show it as written.
+        return str(self.args[0]) if self.args else ""
+
+
+@dataclass(frozen=True)
+class EpisodeMeta:
+    """The parsed ``ep_meta`` attribute of one demo.
+
+    Attributes:
+        instruction: the language instruction (``ep_meta["lang"]``).
+        task: the task name (``ep_meta["task"]``, else ``env_args["env_name"]`` of the file,
+            else ``None``).
+        relevant: instruction-relevant instance names (empty when absent, e.g. RoboCasa).
+        id_to_name: segmentation instance id → instance name (empty when absent).
+        raw: the whole parsed ``ep_meta`` dict (RoboCasa keeps layout/style info here).
+    """
+
+    instruction: str
+    task: str | None
+    relevant: frozenset[str]
+    id_to_name: dict[int, str]
+    raw: dict[str, Any] = field(repr=False)
+
+
+def _demo_index(key: str) -> int | None:
+    m = _DEMO_RE.match(key)
+    return int(m.group(1)) if m else None
+
+
+def _sorted_demo_keys(keys: Iterable[str]) -> tuple[str, ...]:
+    found = [(i, k) for k in keys if (i := _demo_index(k)) is not None]
+    return tuple(k for _, k in sorted(found))
+
+
+def _attr_str(value: Any) -> str:
+    """An HDF5 string attribute as ``str`` (h5py may hand back bytes or numpy strings)."""
+    if isinstance(value, bytes):
+        return value.decode("utf-8")
+    if isinstance(value, np.ndarray) and value.shape == ():
+        return _attr_str(value[()])
+    return str(value)
+
+
+# --- writer -------------------------------------------------------------------------------
+
+
+class DemoWriter:
+    """Append demos to a robomimic-layout HDF5 file, one complete demo at a time.
+
+    Opens (or creates) ``path`` for appending; numbering continues after the demos already in
+    the file, so a killed collector can be restarted on the same file. Leftover ``_tmp_*``
+    groups of a killed writer are deleted on open.
+
+    Args:
+        path: the HDF5 file.
+        env_args: free-form environment description stored as JSON in ``data.attrs
+            ["env_args"]``. ``None`` keeps whatever the file holds (or writes nothing).
+            (default: ``None``)
+        compression: ``"lzf"``, ``"gzip"`` or ``None`` for the per-step image datasets.
+            (default: ``"lzf"``)
+
+    Raises:
+        ValueError: unknown ``compression``, ``env_args`` not JSON-serialisable, or differing
+            from the ``env_args`` already stored in the file (demos of different
+            environments must not share a file).
+        DemoFileError: the file's stored ``env_args`` is not valid JSON.
+
+    Example::
+
+        with DemoWriter("demos.hdf5", env_args={"env_name": "Lift"}) as w:
+            key = w.append_demo(observations, actions, states)
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        env_args: dict[str, Any] | None = None,
+        compression: str | None = "lzf",
+    ) -> None:
+        if compression not in COMPRESSIONS:
+            raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
+        self.path = os.fspath(path)
+        self.compression = compression
+        env_json: str | None = None
+        if env_args is not None:
+            if not isinstance(env_args, dict):
+                raise ValueError(f"env_args must be a dict, got {type(env_args).__name__}")
+            try:
+                env_json = json.dumps(env_args, sort_keys=True)
+            except (TypeError, ValueError) as err:
+                raise ValueError(f"{self.path}: env_args is not JSON-serialisable: {err}") from err
+        self._file: h5py.File | None = h5py.File(self.path, "a")
+        try:
+            data = self._file.require_group(c.HDF5_DATA)
+            if env_json is not None:
+                self._check_env_args(data, env_json)
+            for key in [k for k in data if k.startswith(TMP_PREFIX)]:
+                del data[key]
+            self._update_total(data)
+            self._file.flush()
+        except BaseException:
+            self._file.close()
+            self._file = None
+            raise
+
+    def _check_env_args(self, data: h5py.Group, env_json: str) -> None:
+        if ATTR_ENV_ARGS in data.attrs:
+            raw = _attr_str(data.attrs[ATTR_ENV_ARGS])
+            try:
+                stored = json.loads(raw)
+            except json.JSONDecodeError as err:
+                raise DemoFileError(
+                    f"{self.path}: 'data' attribute 'env_args' is not valid JSON: {err}"
+                ) from err
+            if stored != json.loads(env_json):
+                raise ValueError(
+                    f"{self.path}: env_args differ from those stored in the file "
+                    f"(stored {raw}, given {env_json}); write demos of another environment "
+                    "to another file"
+                )
+        else:
+            data.attrs[ATTR_ENV_ARGS] = env_json
+
+    @staticmethod
+    def _update_total(data: h5py.Group) -> None:
+        total = 0
+        for key in _sorted_demo_keys(data):
+            demo = data[key]
+            if ATTR_NUM_SAMPLES in demo.attrs:
+                total += int(demo.attrs[ATTR_NUM_SAMPLES])
+            elif c.HDF5_ACTIONS in demo:
+                total += int(demo[c.HDF5_ACTIONS].shape[0])
+        data.attrs[ATTR_TOTAL] = total
+
+    @property
+    def _data(self) -> h5py.Group:
+        if self._file is None:
+            raise ValueError(f"{self.path}: the DemoWriter is closed")
+        return self._file[c.HDF5_DATA]
+
+    @property
+    def demo_keys(self) -> tuple[str, ...]:
+        """The complete demos in the file, sorted numerically."""
+        return _sorted_demo_keys(self._data)
+
+    def __len__(self) -> int:
+        return len(self.demo_keys)
+
+    def next_demo_key(self) -> str:
+        """The key the next :meth:`append_demo` will write (``demo_<max index + 1>``)."""
+        indices = [i for k in self._data if (i := _demo_index(k)) is not None]
+        return f"{c.HDF5_DEMO_PREFIX}{max(indices) + 1 if indices else 0}"
+
+    def append_demo(
+        self,
+        steps: Sequence[Observation] | Iterable[Observation],
+        actions: np.ndarray,
+        states: np.ndarray | None = None,
+        extra_meta: dict[str, Any] | None = None,
+    ) -> str:
+        """Validate and write one demo; it becomes visible only once complete.
+
+        Args:
+            steps: the ``T`` observations of the demo (all with the same cameras, image
+                sizes, ``id_to_name``, instruction, task, relevant names and proprio shape).
+            actions: ``[T, Da]`` finite actions, stored as float32.
+            states: optional ``[T, S]`` simulator states, stored as float64 (needed to
+                re-render observations later).
+            extra_meta: more JSON-serialisable ``ep_meta`` entries (not ``lang``, ``task``,
+                ``relevant`` or ``id_to_name``). (default: ``None``)
+
+        Returns:
+            The demo key, e.g. ``"demo_3"``.
+
+        Raises:
+            ObservationError: a step breaks the observation contract or differs from step 0;
+                the message names ``"<path> demo_N step t"``.
+            ValueError: no step, ``actions``/``states`` of the wrong shape, length other than
+                ``T`` or non-finite, or ``extra_meta`` reserved or not JSON-serialisable.
+        """
+        data = self._data
+        key = self.next_demo_key()
+        obs_list = list(steps)
+        T = len(obs_list)
+        if T == 0:
+            raise ValueError(f"{self.path} {key}: a demo needs at least one step")
+        for t, obs in enumerate(obs_list):
+            validate_observation(obs, where=f"{self.path} {key} step {t}")
+        _check_consistent(obs_list, f"{self.path} {key}")
+        act = _check_array("actions", actions, T, f"{self.path} {key}", np.float32)
+        sta = (
+            None
+            if states is None
+            else _check_array("states", states, T, f"{self.path} {key}", np.float64)
+        )
+        meta_json = self._meta_json(obs_list[0], extra_meta, key)
+
+        tmp = f"{TMP_PREFIX}{key}"
+        if tmp in data:
+            del data[tmp]
+        group = data.create_group(tmp)
+        try:
+            self._write_demo(group, obs_list, act, sta)
+            group.attrs[c.HDF5_EP_META] = meta_json
+            group.attrs[ATTR_NUM_SAMPLES] = T
+            data.move(tmp, key)
+        except BaseException:
+            if tmp in data:
+                del data[tmp]
+            raise
+        self._update_total(data)
+        assert self._file is not None
+        self._file.flush()
+        return key
+
+    def _meta_json(self, obs: Observation, extra_meta: dict[str, Any] | None, key: str) -> str:
+        meta: dict[str, Any] = {
+            c.EP_META_LANG: obs.instruction,
+            c.EP_META_TASK: obs.task,
+            c.EP_META_RELEVANT: sorted(obs.relevant),
+            c.EP_META_ID_TO_NAME: {str(int(i)): name for i, name in sorted(obs.id_to_name.items())},
+        }
+        if extra_meta:
+            clash = sorted(set(extra_meta) & set(RESERVED_META))
+            if clash:
+                raise ValueError(
+                    f"{self.path} {key}: extra_meta may not set the reserved ep_meta keys {clash}"
+                )
+            meta.update(extra_meta)
+        try:
+            return json.dumps(meta)
+        except (TypeError, ValueError) as err:
+            raise ValueError(
+                f"{self.path} {key}: extra_meta is not JSON-serialisable: {err}"
+            ) from err
+
+    def _write_demo(
+        self,
+        group: h5py.Group,
+        steps: list[Observation],
+        actions: np.ndarray,
+        states: np.ndarray | None,
+    ) -> None:
+        T = len(steps)
+        group.create_dataset(c.HDF5_ACTIONS, data=actions)
+        if states is not None:
+            group.create_dataset(c.HDF5_STATES, data=states)
+        obs_group = group.create_group(c.HDF5_OBS, track_order=True)
+        first = steps[0]
+        for cam, frame in first.cameras.items():
+            keys = camera_keys(cam)
+            for name in _FIELDS:
+                shape = np.shape(getattr(frame, name))
+                if name in _PER_STEP_CHUNKED:
+                    obs_group.create_dataset(
+                        keys[name],
+                        shape=(T, *shape),
+                        dtype=_DTYPES[name],
+                        chunks=(1, *shape),
+                        compression=self.compression,
+                    )
+                else:
+                    obs_group.create_dataset(keys[name], shape=(T, *shape), dtype=_DTYPES[name])
+        if first.proprio is not None:
+            p = np.asarray(first.proprio)
+            obs_group.create_dataset(c.OBS_PROPRIO, shape=(T, *p.shape), dtype=p.dtype)
+        for t, obs in enumerate(steps):
+            _write_step(obs_group, t, obs)
+
+    def close(self) -> None:
+        """Flush and close the file (idempotent)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> DemoWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def _write_step(obs_group: h5py.Group, t: int, obs: Observation) -> None:
+    """Write step ``t`` of an (already validated) observation into the demo's ``obs`` group."""
+    for cam, frame in obs.cameras.items():
+        keys = camera_keys(cam)
+        for name in _FIELDS:
+            obs_group[keys[name]][t] = np.asarray(getattr(frame, name), dtype=_DTYPES[name])
+    if obs.proprio is not None:
+        obs_group[c.OBS_PROPRIO][t] = np.asarray(obs.proprio)
+
+
+def _check_array(
+    name: str, value: np.ndarray, steps: int, where: str, dtype: type[np.generic]
+) -> np.ndarray:
+    arr = np.asarray(value)
+    if arr.ndim != 2:
+        raise ValueError(f"{where}: `{name}` must be [T, D], got shape {arr.shape}")
+    if arr.shape[0] != steps:
+        raise ValueError(
+            f"{where}: `{name}` has {arr.shape[0]} rows but the demo has {steps} steps"
+        )
+    if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+        raise ValueError(f"{where}: `{name}` must be numeric, got {arr.dtype}")
+    out = arr.astype(dtype, copy=False)
+    if not np.isfinite(out).all():
+        raise ValueError(f"{where}: `{name}` has non-finite values")
+    return out
+
+
+def _check_consistent(steps: list[Observation], where: str) -> None:
+    """Every step must share cameras, image sizes and episode-level fields with step 0."""
+    first = steps[0]
+    ids0 = {int(k): v for k, v in first.id_to_name.items()}
+    shapes0 = {cam: _frame_shapes(f) for cam, f in first.cameras.items()}
+    p0 = None if first.proprio is None else np.asarray(first.proprio)
+    for t, obs in enumerate(steps[1:], start=1):
+        at = f"{where} step {t}"
+        if tuple(obs.cameras) != tuple(first.cameras):
+            raise ObservationError(
+                f"{at}: cameras {list(obs.cameras)} differ from step 0's {list(first.cameras)}"
+            )
+        for cam, frame in obs.cameras.items():
+            if _frame_shapes(frame) != shapes0[cam]:
+                raise ObservationError(
+                    f"{at} camera {cam!r}: shapes {_frame_shapes(frame)} differ from step 0's "
+                    f"{shapes0[cam]}"
+                )
+        if {int(k): v for k, v in obs.id_to_name.items()} != ids0:
+            raise ObservationError(f"{at}: `id_to_name` differs from step 0's")
+        for attr in ("instruction", "task", "relevant"):
+            if getattr(obs, attr) != getattr(first, attr):
+                raise ObservationError(
+                    f"{at}: `{attr}` {getattr(obs, attr)!r} differs from step 0's "
+                    f"{getattr(first, attr)!r}"
+                )
+        if (obs.proprio is None) != (p0 is None):
+            raise ObservationError(f"{at}: `proprio` must be given at every step or at none")
+        if p0 is not None:
+            p = np.asarray(obs.proprio)
+            if p.shape != p0.shape or p.dtype != p0.dtype:
+                raise ObservationError(
+                    f"{at}: `proprio` {p.dtype} {p.shape} differs from step 0's "
+                    f"{p0.dtype} {p0.shape}"
+                )
+    # validate_observation checked that segmentation ids are keys of id_to_name.
+    if ids0 and max(ids0) > np.iinfo(np.int32).max:
+        raise ObservationError(f"{where} step 0: `id_to_name` ids exceed int32")
+
+
+def _frame_shapes(frame: CameraFrame) -> tuple[tuple[int, ...], ...]:
+    return tuple(tuple(np.shape(getattr(frame, name))) for name in _FIELDS)
+
+
+# --- reader -------------------------------------------------------------------------------
+
+
+class DemoReader:
+    """Read demos of a robomimic-layout HDF5 file; :meth:`observation` reads a single step.
+
+    The file stays open until :meth:`close` (or the ``with`` block ends). h5py handles are
+    not fork-safe: open one reader per DataLoader worker.
+
+    Args:
+        path: the HDF5 file.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        DemoFileError: the file has no ``data`` group.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = os.fspath(path)
+        if not os.path.exists(self.path):
+            raise FileNotFoundError(f"{self.path}: no such demo file")
+        self._file: h5py.File | None = h5py.File(self.path, "r")
+        if c.HDF5_DATA not in self._file:
+            self._file.close()
+            self._file = None
+            raise DemoFileError(f"{self.path}: no '{c.HDF5_DATA}' group (not a demo file)")
+        self._demo_keys = _sorted_demo_keys(self._file[c.HDF5_DATA])
+        self._meta: dict[str, EpisodeMeta] = {}  # parsed ep_meta per demo (file is read-only)
+
+    # -- file level --
+
+    @property
+    def _data(self) -> h5py.Group:
+        if self._file is None:
+            raise ValueError(f"{self.path}: the DemoReader is closed")
+        return self._file[c.HDF5_DATA]
+
+    @property
+    def demo_keys(self) -> tuple[str, ...]:
+        """Complete demos, sorted numerically (``demo_2`` before ``demo_10``); no ``_tmp_*``."""
+        return self._demo_keys
+
+    def __len__(self) -> int:
+        return len(self._demo_keys)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._demo_keys)
+
+    def __contains__(self, demo: object) -> bool:
+        return demo in self._demo_keys
+
+    @property
+    def env_args(self) -> dict[str, Any] | None:
+        """The parsed ``data.attrs["env_args"]``, or ``None`` when absent.
+
+        Raises:
+            DemoFileError: ``env_args`` is not a JSON object.
+        """
+        attrs = self._data.attrs
+        if ATTR_ENV_ARGS not in attrs:
+            return None
+        raw = _attr_str(attrs[ATTR_ENV_ARGS])
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError as err:
+            raise DemoFileError(
+                f"{self.path}: '{c.HDF5_DATA}' attribute 'env_args' is not valid JSON: {err}"
+            ) from err
+        if not isinstance(value, dict):
+            raise DemoFileError(
+                f"{self.path}: '{c.HDF5_DATA}' attribute 'env_args' must be a JSON object"
+            )
+        return value
+
+    # -- demo level --
+
+    def _group(self, demo: str) -> h5py.Group:
+        data = self._data
+        if demo not in self._demo_keys:
+            shown = ", ".join(self._demo_keys[:5]) + (" ..." if len(self) > 5 else "")
+            raise DemoFileError(
+                f"{self.path}: no demo '{demo}' (key '{c.HDF5_DATA}/{demo}'; "
+                f"the file has {len(self)}: {shown or 'none'})"
+            )
+        return data[demo]
+
+    def _dataset(self, demo: str, key: str) -> h5py.Dataset:
+        group = self._group(demo)
+        if key not in group:
+            raise DemoFileError(f"{self.path}: {demo} has no '{key}'")
+        ds = group[key]
+        if not isinstance(ds, h5py.Dataset):
+            raise DemoFileError(f"{self.path}: {demo} '{key}' is not a dataset")
+        return ds
+
+    def num_steps(self, demo: str) -> int:
+        """Number of steps ``T`` (length of ``actions``).
+
+        Raises:
+            DemoFileError: no such demo, or it has no ``actions``.
+        """
+        return int(self._dataset(demo, c.HDF5_ACTIONS).shape[0])
+
+    def actions(self, demo: str) -> np.ndarray:
+        """``[T, Da]`` actions as stored (float32 in files written here).
+
+        Raises:
+            DemoFileError: no such demo, or it has no ``actions``.
+        """
+        return np.asarray(self._dataset(demo, c.HDF5_ACTIONS)[()])
+
+    def states(self, demo: str) -> np.ndarray:
+        """``[T, S]`` simulator states as stored (float64).
+
+        Raises:
+            DemoFileError: no such demo, or it has no ``states``.
+        """
+        return np.asarray(self._dataset(demo, c.HDF5_STATES)[()])
+
+    def episode_meta(self, demo: str) -> EpisodeMeta:
+        """Parse the demo's ``ep_meta`` attribute.
+
+        Returns:
+            The :class:`EpisodeMeta` (cached per demo: treat its dicts as read-only);
+            ``task`` falls back to ``env_args["env_name"]``.
+
+        Raises:
+            DemoFileError: no such demo; ``ep_meta`` missing, not valid JSON, not an object;
+                ``lang`` missing or empty; ``relevant``/``id_to_name`` malformed.
+        """
+        cached = self._meta.get(demo)
+        if cached is not None:
+            return cached
+        group = self._group(demo)
+        where = f"{self.path}: {demo}"
+        if c.HDF5_EP_META not in group.attrs:
+            raise DemoFileError(f"{where} has no '{c.HDF5_EP_META}' attribute")
+        try:
+            raw = json.loads(_attr_str(group.attrs[c.HDF5_EP_META]))
+        except json.JSONDecodeError as err:
+            raise DemoFileError(f"{where} '{c.HDF5_EP_META}' is not valid JSON: {err}") from err
+        if not isinstance(raw, dict):
+            raise DemoFileError(
+                f"{where} '{c.HDF5_EP_META}' must be a JSON object, got {type(raw).__name__}"
+            )
+        lang = raw.get(c.EP_META_LANG)
+        if c.EP_META_LANG not in raw:
+            raise DemoFileError(
+                f"{where} '{c.HDF5_EP_META}' has no '{c.EP_META_LANG}' (the language instruction)"
+            )
+        if not isinstance(lang, str) or not lang.strip():
+            raise DemoFileError(
+                f"{where} '{c.HDF5_EP_META}' '{c.EP_META_LANG}' must be a non-empty string, "
+                f"got {lang!r}"
+            )
+        task = raw.get(c.EP_META_TASK)
+        if task is None:
+            env = self.env_args
+            name = env.get("env_name") if env else None
+            task = name if isinstance(name, str) and name else None
+        elif not isinstance(task, str):
+            raise DemoFileError(f"{where} '{c.HDF5_EP_META}' '{c.EP_META_TASK}' must be a string")
+        relevant = raw.get(c.EP_META_RELEVANT, [])
+        if not isinstance(relevant, list) or not all(isinstance(r, str) for r in relevant):
+            raise DemoFileError(
+                f"{where} '{c.HDF5_EP_META}' '{c.EP_META_RELEVANT}' must be a list of names"
+            )
+        id_to_name = _parse_id_to_name(raw.get(c.EP_META_ID_TO_NAME, {}), where)
+        meta = EpisodeMeta(
+            instruction=lang,
+            task=task,
+            relevant=frozenset(relevant),
+            id_to_name=id_to_name,
+            raw=raw,
+        )
+        self._meta[demo] = meta
+        return meta
+
+    def cameras(self, demo: str) -> tuple[str, ...]:
+        """Camera names, from the ``obs/<camera>_image`` keys, in stored order.
+
+        Raises:
+            DemoFileError: no such demo, or it has no ``obs`` group.
+        """
+        obs = self._obs_group(demo)
+        suffix = c.OBS_RGB_SUFFIX
+        return tuple(k[: -len(suffix)] for k in obs if k.endswith(suffix) and len(k) > len(suffix))
+
+    def _obs_group(self, demo: str) -> h5py.Group:
+        group = self._group(demo)
+        if c.HDF5_OBS not in group:
+            raise DemoFileError(f"{self.path}: {demo} has no '{c.HDF5_OBS}'")
+        return group[c.HDF5_OBS]
+
+    def missing_scene_graph_keys(self, demo: str) -> tuple[str, ...]:
+        """Keys :meth:`observation` needs that the demo lacks.
+
+        Returns:
+            Paths like ``"obs/agentview_depth"`` and ``"ep_meta.id_to_name"``; empty when
+            the demo has depth, instance segmentation, intrinsics and extrinsics for every
+            camera and ``task``/``relevant``/``id_to_name`` in ``ep_meta``.
+
+        Raises:
+            DemoFileError: no such demo, no ``obs`` group, or no camera at all.
+        """
+        obs = self._obs_group(demo)
+        cams = self.cameras(demo)
+        if not cams:
+            raise DemoFileError(
+                f"{self.path}: {demo} has no camera (no 'obs/<camera>{c.OBS_RGB_SUFFIX}' key)"
+            )
+        missing = [
+            f"{c.HDF5_OBS}/{key}"
+            for cam in cams
+            for key in camera_keys(cam).values()
+            if key not in obs
+        ]
+        group = self._group(demo)
+        meta: Any = None
+        if c.HDF5_EP_META in group.attrs:
+            try:
+                meta = json.loads(_attr_str(group.attrs[c.HDF5_EP_META]))
+            except json.JSONDecodeError:
+                meta = None
+        meta_keys = (c.EP_META_TASK, c.EP_META_RELEVANT, c.EP_META_ID_TO_NAME)
+        for key in meta_keys:
+            if not isinstance(meta, dict) or key not in meta:
+                missing.append(f"{c.HDF5_EP_META}.{key}")
+        return tuple(missing)
+
+    def has_scene_graph_keys(self, demo: str) -> bool:
+        """Whether :meth:`observation` can build scene-graph observations from the file alone.
+
+        ``False`` for RoboCasa's own files (RGB only): re-render from :meth:`states`.
+
+        Raises:
+            DemoFileError: no such demo, no ``obs`` group, or no camera at all.
+        """
+        return not self.missing_scene_graph_keys(demo)
+
+    def observation(
+        self,
+        demo: str,
+        t: int,
+        cameras: Sequence[str] | None = None,
+        validate: bool = True,
+    ) -> Observation:
+        """Read step ``t`` of ``demo`` (only that step is read from disk).
+
+        Args:
+            demo: the demo key, e.g. ``"demo_3"``.
+            t: the step, ``0 <= t < num_steps(demo)`` (negative counts from the end).
+            cameras: the cameras to read (default: all, in stored order).
+            validate: check the result with :func:`validate_observation`. (default: ``True``)
+
+        Returns:
+            The :class:`Observation` (rgb uint8, depth float32, segmentation int32,
+            intrinsics/extrinsics float64, proprio when ``obs/robot0_proprio`` exists).
+
+        Raises:
+            DemoFileError: missing demo, key or ``ep_meta`` entry; for RGB-only (RoboCasa)
+                files the message lists the missing keys and says to re-render from
+                ``states``.
+            IndexError: ``t`` out of range.
+            ObservationError: the stored step breaks the contract (``validate=True``).
+        """
+        meta = self.episode_meta(demo)
+        cams = self._check_readable(demo, meta, cameras)
+        return self._read_step(demo, self._step_index(demo, t), cams, meta, validate)
+
+    def iter_observations(
+        self,
+        demo: str,
+        stride: int = 1,
+        cameras: Sequence[str] | None = None,
+        validate: bool = True,
+    ) -> Iterator[Observation]:
+        """Yield the observations of steps ``0, stride, 2·stride, ...`` of ``demo``.
+
+        Args:
+            demo: the demo key.
+            stride: step between yielded observations (>= 1). (default: ``1``)
+            cameras: the cameras to read (default: all).
+            validate: check each with :func:`validate_observation`. (default: ``True``)
+
+        Returns:
+            An iterator of :class:`Observation` (checks run before the first is yielded).
+
+        Raises:
+            ValueError: ``stride < 1``.
+            DemoFileError: as :meth:`observation`.
+        """
+        if not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"stride must be an integer >= 1, got {stride!r}")
+        meta = self.episode_meta(demo)
+        cams = self._check_readable(demo, meta, cameras)
+        T = self.num_steps(demo)
+
+        def generate() -> Iterator[Observation]:
+            for t in range(0, T, stride):
+                yield self._read_step(demo, t, cams, meta, validate)
+
+        return generate()
+
+    def _step_index(self, demo: str, t: int) -> int:
+        T = self.num_steps(demo)
+        if not isinstance(t, (int, np.integer)) or not -T <= t < T:
+            raise IndexError(f"{self.path}: {demo} step {t} out of range (it has {T} steps)")
+        return int(t) % T
+
+    def _check_readable(
+        self, demo: str, meta: EpisodeMeta, cameras: Sequence[str] | None
+    ) -> tuple[str, ...]:
+        obs = self._obs_group(demo)
+        cams = self.cameras(demo) if cameras is None else tuple(cameras)
+        if not cams:
+            raise DemoFileError(
+                f"{self.path}: {demo} has no camera (no 'obs/<camera>{c.OBS_RGB_SUFFIX}' key)"
+            )
+        for cam in cams:
+            rgb_key = camera_keys(cam)["rgb"]
+            if rgb_key not in obs:
+                raise DemoFileError(f"{self.path}: {demo} has no '{c.HDF5_OBS}/{rgb_key}'")
+        missing = [
+            f"{c.HDF5_OBS}/{key}"
+            for cam in cams
+            for name, key in camera_keys(cam).items()
+            if name != "rgb" and key not in obs
+        ]
+        if len(missing) == (len(_FIELDS) - 1) * len(cams):
+            raise DemoFileError(
+                f"{self.path}: {demo} has RGB only (missing {missing}), like RoboCasa's own "
+                "files: depth, instance segmentation and camera matrices must be re-rendered "
+                f"from '{c.HDF5_STATES}' (DemoReader.states) before building scene graphs"
+            )
+        if len(missing) == 1:
+            raise DemoFileError(f"{self.path}: {demo} has no '{missing[0]}'")
+        if missing:
+            raise DemoFileError(f"{self.path}: {demo} has no {missing}")
+        for key, value in (
+            (c.EP_META_TASK, meta.task),
+            (c.EP_META_RELEVANT, c.EP_META_RELEVANT in meta.raw),
+            (c.EP_META_ID_TO_NAME, c.EP_META_ID_TO_NAME in meta.raw),
+        ):
+            if not value:
+                raise DemoFileError(
+                    f"{self.path}: {demo} '{c.HDF5_EP_META}' has no '{key}' (needed for "
+                    "scene graphs; re-render from 'states' to recover instance names)"
+                )
+        return cams
+
+    def _read_step(
+        self,
+        demo: str,
+        t: int,
+        cams: tuple[str, ...],
+        meta: EpisodeMeta,
+        validate: bool,
+    ) -> Observation:
+        obs = self._obs_group(demo)
+        frames: dict[str, CameraFrame] = {}
+        for cam in cams:
+            keys = camera_keys(cam)
+            arrays = {name: np.asarray(obs[keys[name]][t]) for name in _FIELDS}
+            frames[cam] = CameraFrame(**arrays)
+        proprio = np.asarray(obs[c.OBS_PROPRIO][t]) if c.OBS_PROPRIO in obs else None
+        assert meta.task is not None
+        result = Observation(
+            cameras=frames,
+            id_to_name=dict(meta.id_to_name),
+            instruction=meta.instruction,
+            task=meta.task,
+            relevant=meta.relevant,
+            proprio=proprio,
+        )
+        if validate:
+            validate_observation(result, where=f"{self.path} {demo} step {t}")
+        return result
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> DemoReader:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def _parse_id_to_name(value: Any, where: str) -> dict[int, str]:
+    key = f"'{c.HDF5_EP_META}' '{c.EP_META_ID_TO_NAME}'"
+    if not isinstance(value, Mapping):
+        raise DemoFileError(f'{where} {key} must be a JSON object {{"<id>": name}}')
+    out: dict[int, str] = {}
+    for k, name in value.items():
+        try:
+            i = int(k)
+        except (TypeError, ValueError):
+            raise DemoFileError(f"{where} {key} has a non-integer id {k!r}") from None
+        if i <= 0:
+            raise DemoFileError(f"{where} {key} ids must be > 0, got {k!r}")
+        if not isinstance(name, str) or not name:
+            raise DemoFileError(f"{where} {key}[{k!r}] must be a non-empty name, got {name!r}")
+        out[i] = name
+    return out

@@ -1,0 +1,106 @@
+"""Scene-graph transforms: observations → per-view node sets → Split-View / Fusion graphs.
+
+Each is a :class:`torch_geometric.transforms.BaseTransform` that never mutates its input;
+chain them with :class:`torch_geometric.transforms.Compose` or use
+:func:`scene_graph_transform`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from torch import nn
+from torch_geometric.transforms import BaseTransform, Compose
+
+from sir_pyg.data.transforms.box_features import AddBoxFeatures, box_features, mask_boxes
+from sir_pyg.data.transforms.build_graph import (
+    BuildFusionGraph,
+    BuildSplitViewGraphs,
+    edge_feature_dim,
+    node_feature_dim,
+)
+from sir_pyg.data.transforms.crop_features import AddCropFeatures, extract_crops
+from sir_pyg.data.transforms.extract_instances import (
+    ExtractInstances,
+    Views,
+    binary_dilation,
+    binary_opening,
+)
+from sir_pyg.data.transforms.label_features import AddLabelFeatures
+from sir_pyg.data.transforms.point_features import AddPointFeatures, backproject
+from sir_pyg.data.transforms.view_transform import ViewTransform
+from sir_pyg.data.vocabulary import LabelVocabulary
+
+
+def scene_graph_transform(
+    modalities: Sequence[str],
+    vocabulary: LabelVocabulary | None = None,
+    crop_encoder: nn.Module | str | Path | None = None,
+    point_encoder: nn.Module | str | Path | None = None,
+    views: str = "split",
+    cameras: list[str] | None = None,
+    min_pixels: int = 10,
+    opening: int = 3,
+    num_points: int = 256,
+) -> Compose:
+    """The standard chain: :class:`ExtractInstances` → the modality transforms → a builder.
+
+    Args:
+        modalities: subset of ``("label", "box", "crop", "points")``.
+        vocabulary: needed for ``label``. (default: ``None``)
+        crop_encoder: needed for ``crop``. (default: ``None``)
+        point_encoder: needed for ``points``. (default: ``None``)
+        views: ``"split"`` (dict of per-camera graphs) or ``"fusion"`` (one graph).
+            (default: ``"split"``)
+        cameras: cameras to use (default: all).
+        min_pixels: minimum mask size after cleaning. (default: ``10``)
+        opening: opening kernel size. (default: ``3``)
+        num_points: points per object for ``points``. (default: ``256``)
+    """
+    mods = set(modalities)
+    chain: list[BaseTransform] = [ExtractInstances(cameras, min_pixels, opening)]
+    if "label" in mods:
+        if vocabulary is None:
+            raise ValueError("the 'label' modality needs a `vocabulary`")
+        chain.append(AddLabelFeatures(vocabulary))
+    if "box" in mods:
+        chain.append(AddBoxFeatures())
+    if "crop" in mods:
+        if crop_encoder is None:
+            raise ValueError("the 'crop' modality needs a `crop_encoder`")
+        chain.append(AddCropFeatures(crop_encoder))
+    if "points" in mods:
+        if point_encoder is None:
+            raise ValueError("the 'points' modality needs a `point_encoder`")
+        chain.append(AddPointFeatures(point_encoder, num_points))
+    if views == "split":
+        chain.append(BuildSplitViewGraphs(modalities))
+    elif views == "fusion":
+        chain.append(BuildFusionGraph(modalities))
+    else:
+        raise ValueError(f"`views` must be 'split' or 'fusion', got {views!r}")
+    return Compose(chain)
+
+
+__all__ = [
+    "AddBoxFeatures",
+    "AddCropFeatures",
+    "AddLabelFeatures",
+    "AddPointFeatures",
+    "BuildFusionGraph",
+    "BuildSplitViewGraphs",
+    "ExtractInstances",
+    "LabelVocabulary",
+    "ViewTransform",
+    "Views",
+    "backproject",
+    "binary_dilation",
+    "binary_opening",
+    "box_features",
+    "edge_feature_dim",
+    "extract_crops",
+    "mask_boxes",
+    "node_feature_dim",
+    "scene_graph_transform",
+]

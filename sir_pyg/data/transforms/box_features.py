@@ -1,0 +1,50 @@
+"""Bounding-box modality: 4 corners and the centre of each mask, normalised by image size."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+from torch_geometric.data import Data
+
+from sir_pyg.data.transforms.view_transform import ViewTransform
+
+
+def mask_boxes(masks: Tensor) -> Tensor:
+    """Tight pixel boxes ``[N, 4]`` (x0, y0, x1, y1), ``x1``/``y1`` exclusive, of
+    ``[N, H, W]`` non-empty bool masks; batched."""
+    n, h, w = masks.shape
+    cols = masks.any(dim=1)  # [N, W]
+    rows = masks.any(dim=2)  # [N, H]
+    ar_w = torch.arange(w, device=masks.device)
+    ar_h = torch.arange(h, device=masks.device)
+    x0 = torch.where(cols, ar_w, w).amin(dim=1)
+    x1 = torch.where(cols, ar_w, -1).amax(dim=1) + 1
+    y0 = torch.where(rows, ar_h, h).amin(dim=1)
+    y1 = torch.where(rows, ar_h, -1).amax(dim=1) + 1
+    return torch.stack([x0, y0, x1, y1], dim=1).view(n, 4)
+
+
+def box_features(boxes: Tensor, height: int, width: int) -> Tensor:
+    """``[N, 10]`` float32: corners (x0,y0), (x1,y0), (x0,y1), (x1,y1) and the centre,
+    each divided by (W, H) so values lie in [0, 1]."""
+    b = boxes.float()
+    x0, y0, x1, y1 = (b[:, i] / (width if i % 2 == 0 else height) for i in range(4))
+    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+    return torch.stack([x0, y0, x1, y0, x0, y1, x1, y1, cx, cy], dim=1)
+
+
+class AddBoxFeatures(ViewTransform):
+    """Adds ``box [N, 4]`` (pixels, exclusive max), ``x_box [N, 10]`` (normalised corners
+    and centre) and ``box_centre [N, 2]`` (normalised, used for edge distances)."""
+
+    def transform_view(self, view: Data, camera: str) -> Data:
+        masks = view.mask
+        h, w = masks.shape[-2:]
+        if "box" not in view:  # ExtractInstances already stores the cleaned masks' boxes
+            view.box = mask_boxes(masks)
+        view.x_box = box_features(view.box, h, w)
+        view.box_centre = view.x_box[:, 8:10]
+        return view
+
+    def __repr__(self) -> str:
+        return f"{self.__class__.__name__}()"

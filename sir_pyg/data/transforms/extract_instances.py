@@ -1,0 +1,145 @@
+"""Nodes from masks: one node per instance visible in a camera view."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch_geometric.data import Data
+from torch_geometric.transforms import BaseTransform
+
+from sir_pyg import constants as c
+from sir_pyg.data.observation import Observation, ObservationError, validate_observation
+
+#: A sample between transforms: camera name → per-view ``Data`` (Split-View layout).
+Views = dict[str, Data]
+
+
+def binary_opening(masks: Tensor, size: int) -> Tensor:
+    """Morphological opening (erosion then dilation) of ``[N, H, W]`` bool masks with a
+    ``size × size`` square, batched over masks; removes specks thinner than ``size``."""
+    if size <= 1 or masks.numel() == 0:
+        return masks
+    pad = size // 2
+    m = masks.unsqueeze(1).float()
+    eroded = -F.max_pool2d(
+        -F.pad(m, (pad, size - 1 - pad, pad, size - 1 - pad), value=1.0), size, 1
+    )
+    opened = F.max_pool2d(F.pad(eroded, (pad, size - 1 - pad, pad, size - 1 - pad)), size, 1)
+    return opened.squeeze(1) > 0.5
+
+
+def binary_dilation(masks: Tensor, pixels: int) -> Tensor:
+    """Dilate ``[N, H, W]`` bool masks by ``pixels`` (a ``2p+1`` square), batched."""
+    if pixels <= 0 or masks.numel() == 0:
+        return masks
+    k = 2 * pixels + 1
+    return F.max_pool2d(masks.unsqueeze(1).float(), k, 1, pixels).squeeze(1) > 0.5
+
+
+class ExtractInstances(BaseTransform):
+    r"""Turn an :class:`~sir_pyg.data.observation.Observation` into per-view node sets.
+
+    For each camera, every instance id in the segmentation (except background 0) becomes a
+    node: its mask is cleaned with a morphological opening (as in the authors' rollouts)
+    and dropped if fewer than :obj:`min_pixels` pixels remain. Nodes are ordered by
+    instance id. The output maps camera name → ``Data`` with ``mask [N, H, W]`` bool,
+    ``instance [N]`` long, ``box [N, 4]`` (tight pixel box of the cleaned mask, x0, y0,
+    x1, y1 with exclusive max), ``names``, ``relevant [N]`` bool, the camera's ``rgb``,
+    ``depth``, ``intrinsics``, ``extrinsics`` as tensors, and ``instruction``/``task``;
+    the feature transforms read these and the graph builders drop them.
+
+    Args:
+        cameras: cameras to use, in order (default: all, in the observation's order).
+        min_pixels: masks with fewer pixels after cleaning are dropped. (default: ``10``)
+        opening: side of the square structuring element of the opening; ``0`` or ``1``
+            disables it. (default: ``3``)
+        allow_invalid_depth: pass invalid depth through (the point-cloud transform skips
+            those pixels) instead of rejecting the observation. (default: ``True``)
+    """
+
+    def __init__(
+        self,
+        cameras: list[str] | None = None,
+        min_pixels: int = 10,
+        opening: int = 3,
+        allow_invalid_depth: bool = True,
+    ) -> None:
+        if min_pixels < 1:
+            raise ValueError(f"`min_pixels` must be >= 1, got {min_pixels}")
+        if opening < 0:
+            raise ValueError(f"`opening` must be >= 0, got {opening}")
+        self.cameras = list(cameras) if cameras is not None else None
+        self.min_pixels = min_pixels
+        self.opening = opening
+        self.allow_invalid_depth = allow_invalid_depth
+        self._kernel = np.ones((opening, opening), np.uint8) if opening > 1 else None
+
+    def forward(self, data: Observation, where: str = "") -> Views:
+        obs = validate_observation(data, where, allow_invalid_depth=self.allow_invalid_depth)
+        cameras = self.cameras if self.cameras is not None else list(obs.cameras)
+        unknown = [cam for cam in cameras if cam not in obs.cameras]
+        if unknown:
+            raise ObservationError(
+                f"{where + ': ' if where else ''}cameras {unknown} are not in the observation "
+                f"(it has {list(obs.cameras)})"
+            )
+        views: Views = {}
+        for cam in cameras:
+            frame = obs.cameras[cam]
+            masks, ids, boxes = self._instances(np.asarray(frame.segmentation))
+            names = [obs.id_to_name[int(i)] for i in ids]
+            view = Data(
+                mask=torch.from_numpy(masks),
+                instance=torch.from_numpy(ids.astype(np.int64)),
+                box=torch.from_numpy(boxes.astype(np.int64)),
+                relevant=torch.tensor([n in obs.relevant for n in names], dtype=torch.bool),
+                rgb=torch.from_numpy(np.ascontiguousarray(frame.rgb)),
+                depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
+                intrinsics=torch.as_tensor(frame.intrinsics, dtype=torch.float64),
+                extrinsics=torch.as_tensor(frame.extrinsics, dtype=torch.float64),
+            )
+            view[c.NAMES] = names
+            view.instruction = obs.instruction
+            view.task = obs.task
+            view.num_nodes = len(names)
+            views[cam] = view
+        if all(v.num_nodes == 0 for v in views.values()):
+            raise ObservationError(
+                f"{where + ': ' if where else ''}no instance is visible in any of the cameras "
+                f"{cameras} (after dropping masks under {self.min_pixels} pixels)"
+            )
+        return views
+
+    def _instances(self, seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Cleaned masks ``[N, H, W]`` bool, ids ``[N]`` and tight boxes ``[N, 4]`` (x0, y0,
+        x1, y1; max exclusive). Per-id work happens on the id's bounding box only."""
+        h, w = seg.shape
+        ids = np.flatnonzero(np.bincount(seg.ravel()))
+        ids = ids[ids != 0]
+        pad = self.opening
+        masks = np.zeros((ids.size, h, w), dtype=bool)
+        keep, boxes = [], []
+        for n, i in enumerate(ids):
+            eq = seg == i
+            rows, cols = np.flatnonzero(eq.any(axis=1)), np.flatnonzero(eq.any(axis=0))
+            r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + 1 + pad, h)
+            c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + 1 + pad, w)
+            m = eq[r0:r1, c0:c1].view(np.uint8)
+            if self._kernel is not None:
+                m = cv2.morphologyEx(m, cv2.MORPH_OPEN, self._kernel)
+            if int(cv2.countNonZero(m)) < self.min_pixels:
+                continue
+            rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+            boxes.append((c0 + cols[0], r0 + rows[0], c0 + cols[-1] + 1, r0 + rows[-1] + 1))
+            masks[n, r0:r1, c0:c1] = m.view(bool)
+            keep.append(n)
+        return masks[keep], ids[keep], np.asarray(boxes, dtype=np.int64).reshape(-1, 4)
+
+    def __repr__(self) -> str:
+        return (
+            f"{self.__class__.__name__}(cameras={self.cameras}, min_pixels={self.min_pixels}, "
+            f"opening={self.opening})"
+        )

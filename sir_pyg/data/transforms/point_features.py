@@ -1,0 +1,88 @@
+"""Point-cloud modality: masked depth back-projected to world points, encoded by PointNet."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+from torch_geometric.data import Data
+
+from sir_pyg import constants as c
+from sir_pyg.data.transforms.crop_features import _resolve_encoder
+from sir_pyg.data.transforms.view_transform import ViewTransform
+
+
+def backproject(depth: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
+    r"""World coordinates ``[H, W, 3]`` of every pixel of a metric z-depth image.
+
+    .. math::
+        \mathbf{X}_{world} = \mathbf{R}\, d\, \mathbf{K}^{-1} [u, v, 1]^{\top} + \mathbf{t}
+
+    with ``(u, v)`` = (column, row) and ``[R | t]`` the camera-to-world transform in the
+    OpenCV camera frame (x right, y down, z forward).
+    """
+    h, w = depth.shape
+    k = intrinsics.to(torch.float64)
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij"
+    )
+    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)  # [H, W, 3]
+    rays = pix @ torch.linalg.inv(k).T
+    cam = rays * depth.to(torch.float64).unsqueeze(-1)
+    t = extrinsics.to(torch.float64)
+    return (cam @ t[:3, :3].T + t[:3, 3]).float()
+
+
+class AddPointFeatures(ViewTransform):
+    """Adds ``pos [N, 3]`` (3D centroid of each object's valid depth pixels) and, with an
+    encoder, ``x_points [N, D]`` from ``num_points`` sampled points (centroid subtracted).
+
+    Pixels with depth ``<= 0`` or non-finite are skipped; an object with no valid pixel in
+    a view raises (its position would be unknown). Sampling is seeded, so the same frame
+    gives the same features every time.
+
+    Args:
+        encoder: ``[B, P, 3] -> [B, D]`` module, a checkpoint path, or ``None`` (positions
+            only). (default: ``None``)
+        num_points: points sampled per object (with replacement). (default: ``256``)
+        seed: sampling seed. (default: ``0``)
+    """
+
+    requires = ("mask", "depth", "intrinsics", "extrinsics")
+
+    def __init__(
+        self, encoder: nn.Module | str | Path | None = None, num_points: int = 256, seed: int = 0
+    ) -> None:
+        if num_points < 1:
+            raise ValueError(f"`num_points` must be >= 1, got {num_points}")
+        self.encoder = None if encoder is None else _resolve_encoder(encoder)
+        self.num_points = num_points
+        self.seed = seed
+
+    @torch.no_grad()
+    def transform_view(self, view: Data, camera: str) -> Data:
+        depth = view.depth
+        world = backproject(depth, view.intrinsics, view.extrinsics).view(-1, 3)
+        valid = view.mask.flatten(1) & (torch.isfinite(depth) & (depth > 0)).view(1, -1)
+        count = valid.sum(dim=1)
+        if bool((count == 0).any()):
+            bad = [view[c.NAMES][i] for i in (count == 0).nonzero().view(-1).tolist()]
+            raise ValueError(f"camera {camera!r}: objects {bad} have no valid depth pixel")
+        weights = valid.float()
+        view[c.POS] = (weights @ world) / count.unsqueeze(1)
+        if self.encoder is not None:
+            n = weights.size(0)
+            if n == 0:
+                dim = int(self.encoder(world.new_zeros(1, self.num_points, 3)).size(1))
+                view.x_points = world.new_zeros(0, dim)
+                return view
+            gen = torch.Generator().manual_seed(self.seed)
+            pick = torch.multinomial(weights, self.num_points, replacement=True, generator=gen)
+            points = world[pick] - view[c.POS].unsqueeze(1)  # [N, P, 3]
+            view.x_points = self.encoder(points).float()
+        return view
+
+    def __repr__(self) -> str:
+        enc = None if self.encoder is None else self.encoder.__class__.__name__
+        return f"{self.__class__.__name__}({enc}, num_points={self.num_points})"
