@@ -1,0 +1,73 @@
+"""Frames/s to build scene graphs from observations (two 128×128 cameras, 2 CPU cores).
+
+Observations are the project's synthetic ray-cast scenes (a table, robot, gripper and
+five cubes), prepared before timing; encoders have random weights (speed does not depend
+on them). Targets (issue "scene graphs"): label+boxes ≥ 2000, +crops ≥ 500, +points ≥ 300.
+
+    python benchmarks/bench_scene_graphs.py [--seconds 5] [--out benchmarks/results/scene_graphs.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from sir_pyg.data.synthetic import synthetic_observation
+from sir_pyg.data.transforms import scene_graph_transform
+from sir_pyg.data.vocabulary import LabelVocabulary
+
+RESULTS = Path(__file__).resolve().parent / "results" / "scene_graphs.json"
+CASES = {
+    "label+box, split": (("label", "box"), "split"),
+    "label+box, fusion": (("label", "box"), "fusion"),
+    "crop+box, split": (("box", "crop"), "split"),
+    "crop+box, fusion": (("box", "crop"), "fusion"),
+    "label+points, split": (("label", "points"), "split"),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--frames", type=int, default=32, help="distinct observations")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    from sir_pyg.encoders import PointNetEncoder, ResNet8
+
+    vocab = LabelVocabulary(
+        ["table", "robot", "gripper", "cube"], aliases={f"cube_{i}": "cube" for i in range(9)}
+    )
+    crop_encoder = ResNet8(embedding_dim=37).eval()
+    point_encoder = PointNetEncoder(embedding_dim=64).eval()
+    frames = [synthetic_observation(seed=i, num_objects=5, size=128) for i in range(args.frames)]
+    results = {}
+    for name, (mods, views) in CASES.items():
+        transform = scene_graph_transform(
+            mods, vocabulary=vocab, crop_encoder=crop_encoder, point_encoder=point_encoder,
+            views=views,
+        )
+        transform(frames[0])  # warm-up
+        count, start = 0, time.perf_counter()
+        with torch.inference_mode():
+            while time.perf_counter() - start < args.seconds:
+                transform(frames[count % len(frames)])
+                count += 1
+        rate = count / (time.perf_counter() - start)
+        results[name] = {"frames_per_s": rate, "frames": count}
+        print(f"{name:>22}: {rate:8.1f} frames/s", flush=True)
+    meta = {"command": " ".join(sys.argv), "torch_threads": torch.get_num_threads(),
+            "image_size": 128, "cameras": 2}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"meta": meta, "results": results}, indent=1))
+    print("\n| configuration | frames/s |\n|---|---|")
+    for name, r in results.items():
+        print(f"| {name} | {r['frames_per_s']:.0f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,159 @@
+"""Tests for the demo window dataset (cache, windows, goals) and the data module."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch_geometric.data import Batch
+
+from sir_pyg.data.datamodule import DemoDataModule, split_demos
+from sir_pyg.data.hdf5 import DemoReader, DemoWriter
+from sir_pyg.data.scene_graph_config import SceneGraphConfig
+from sir_pyg.data.synthetic import synthetic_observation
+from sir_pyg.data.window_dataset import DemoWindowDataset, action_chunk
+from sir_pyg.text import HashingTextEncoder
+
+STEPS = 7
+CONFIG = SceneGraphConfig(
+    modalities=("label", "box"),
+    cameras=("left", "right"),
+    labels=("table", "robot", "gripper", "cube"),
+    aliases={f"cube_{i}": "cube" for i in range(9)},
+)
+
+
+def write_demos(path: Path, num_demos: int = 4, start: int = 0) -> None:
+    with DemoWriter(path) as writer:
+        for demo in range(start, start + num_demos):
+            steps = [synthetic_observation(seed=demo, num_objects=3, size=48) for _ in range(STEPS)]
+            actions = np.random.default_rng(demo).normal(size=(STEPS, 4)).astype(np.float32)
+            writer.append_demo(steps, actions, np.zeros((STEPS, 2)))
+
+
+@pytest.fixture()
+def demo_file(tmp_path: Path) -> Path:
+    path = tmp_path / "demos.hdf5"
+    write_demos(path)
+    return path
+
+
+def make(path: Path, config: SceneGraphConfig = CONFIG, **kw: object) -> DemoWindowDataset:
+    return DemoWindowDataset(
+        path, config, text_encoder=HashingTextEncoder(32), progress=False, **kw
+    )
+
+
+def test_action_chunk_pads_with_last_action_and_masks() -> None:
+    actions = np.arange(12, dtype=np.float32).reshape(6, 2)
+    window, valid = action_chunk(actions, 4, 4)
+    np.testing.assert_array_equal(window, [[8, 9], [10, 11], [10, 11], [10, 11]])
+    np.testing.assert_array_equal(valid, [True, True, False, False])
+    window, valid = action_chunk(actions, 0, 3)
+    np.testing.assert_array_equal(window, actions[:3])
+    assert valid.all()
+
+
+def test_windows_hold_the_graph_actions_and_goal(demo_file: Path) -> None:
+    ds = make(demo_file, chunk=5)
+    assert len(ds) == 4 * STEPS
+    encoder = HashingTextEncoder(32)
+    with DemoReader(demo_file) as reader:
+        for idx in (0, STEPS - 1, 2 * STEPS + 3):
+            sample = ds[idx]
+            assert set(sample) == {"left", "right"}
+            demo = ds.demos[int(ds.demo_of_sample[idx])]
+            t = int(ds.steps[idx])
+            want, valid = action_chunk(np.asarray(reader.actions(demo)), t, 5)
+            meta = reader.episode_meta(demo)
+            for g in sample.values():
+                assert g.action.shape == (1, 5, 4) and g.action_mask.shape == (1, 5)
+                torch.testing.assert_close(g.action[0], torch.from_numpy(want))
+                assert g.action_mask[0].tolist() == valid.tolist()
+                torch.testing.assert_close(g.goal, encoder.encode([meta.instruction]))
+                assert int(g.step) == t
+                assert g.x.shape[1] == CONFIG.node_dim and g.edge_attr.shape[1] == CONFIG.edge_dim
+
+
+def test_cache_is_reused_and_rebuilt_on_change(demo_file: Path, monkeypatch) -> None:
+    first = make(demo_file)
+    assert first.cache_file.is_file()
+
+    def boom(self, progress):  # type: ignore[no-untyped-def]
+        raise AssertionError("reprocessed although the cache is valid")
+
+    with monkeypatch.context() as m:
+        m.setattr(DemoWindowDataset, "_process", boom)
+        again = make(demo_file)
+        assert again.cache_file == first.cache_file and len(again) == len(first)
+    fusion = make(demo_file, SceneGraphConfig(**{**CONFIG.__dict__, "views": "fusion"}))
+    assert fusion.cache_file != first.cache_file and fusion.fusion
+    assert make(demo_file, chunk=3).cache_file != first.cache_file
+    write_demos(demo_file, num_demos=1, start=9)  # the source changed: new key, new samples
+    grown = make(demo_file)
+    assert grown.cache_file != first.cache_file and len(grown) == 5 * STEPS
+
+
+def test_killed_build_leaves_no_loadable_cache(demo_file: Path, monkeypatch) -> None:
+    real_save = torch.save
+
+    def dying_save(obj, f, *args, **kwargs):  # type: ignore[no-untyped-def]
+        real_save({"partial": True}, f)
+        raise KeyboardInterrupt("killed mid-write")
+
+    with monkeypatch.context() as m:
+        m.setattr(torch, "save", dying_save)
+        with pytest.raises(KeyboardInterrupt):
+            make(demo_file)
+    cache_dir = demo_file.with_suffix(".cache")
+    assert not list(cache_dir.glob("*.pt"))  # only a temp file may remain, never the cache
+    ds = make(demo_file)  # the next build succeeds
+    assert len(ds) == 4 * STEPS
+
+
+def test_missing_file_and_bad_window_args(tmp_path: Path, demo_file: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        make(tmp_path / "nope.hdf5")
+    with pytest.raises(ValueError, match="chunk"):
+        make(demo_file, chunk=0)
+
+
+def test_split_demos_is_disjoint_seeded_and_nonempty() -> None:
+    demos = [f"demo_{i}" for i in range(10)]
+    train, val = split_demos(demos, 0.2, seed=1)
+    assert len(val) == 2 and not set(train) & set(val) and set(train) | set(val) == set(demos)
+    assert split_demos(demos, 0.2, seed=1) == (train, val)
+    assert split_demos(demos[:2], 0.01, 0)[1] and split_demos(demos[:1], 0.5, 0) == (demos[:1], [])
+    with pytest.raises(ValueError, match="val_fraction"):
+        split_demos(demos, 1.0, 0)
+
+
+def _first(batch: Batch | dict[str, Batch]) -> Batch:
+    return next(iter(batch.values())) if isinstance(batch, dict) else batch
+
+
+@pytest.mark.parametrize("views", ["split", "fusion"])
+def test_datamodule_batches_and_stats(demo_file: Path, views: str) -> None:
+    config = SceneGraphConfig(**{**CONFIG.__dict__, "views": views})
+    dm = DemoDataModule(
+        str(demo_file), config, text_encoder="hashing", batch_size=5, val_fraction=0.25
+    )
+    dm.setup()
+    assert len(dm.val_demos) == 1 and not set(dm.train_demos) & set(dm.val_demos)
+    batch = next(iter(dm.train_dataloader()))
+    graphs = batch if isinstance(batch, dict) else {"fusion": batch}
+    for g in graphs.values():
+        assert isinstance(g, Batch) and g.num_graphs == 5
+        assert g.x.shape[1] == dm.node_dim and g.edge_attr.shape[1] == dm.edge_dim
+        assert g.goal.shape == (5, dm.goal_dim) and g.action.shape == (5, 10, dm.action_dim)
+        assert g.k.shape == (5,) and g.relevant.dtype == torch.bool
+    assert dm.dataset is not None
+    val_windows = sum(_first(b).num_graphs for b in dm.val_dataloader())
+    assert val_windows == len(dm.dataset.indices_of_demos(dm.val_demos)) == STEPS
+    with DemoReader(demo_file) as reader:
+        train = np.concatenate([reader.actions(d) for d in dm.train_demos])
+    assert dm.action_stats is not None
+    torch.testing.assert_close(dm.action_stats.mean, torch.from_numpy(train.mean(0)))
+    torch.testing.assert_close(dm.action_stats.max, torch.from_numpy(train.max(0)))
