@@ -31,6 +31,8 @@ def look_at(eye: Sequence[float], target: Sequence[float], size: int, fov_deg: f
     z = target_a - eye_a
     z /= np.linalg.norm(z)
     x = np.cross(z, [0.0, 0.0, 1.0])
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: a vertical view direction leaves the camera roll undefined")
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     t = np.eye(4)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.data import Data
 from torchvision.ops import roi_align
@@ -32,8 +33,10 @@ def extract_crops(rgb: Tensor, masks: Tensor, size: int = 64, dilation: int = 2)
         return rgb.new_zeros((0, 3, size, size), dtype=torch.float32)
     grown = binary_dilation(masks, dilation)
     image = rgb.permute(2, 0, 1).float().div_(255.0)  # [3, H, W]
-    masked = image.unsqueeze(0) * grown.unsqueeze(1)  # [N, 3, H, W]
-    box = mask_boxes(grown).float()
+    # [N, 3, H + 2, W + 2]: a 1-pixel black frame, because roi_align clamps samples within
+    # one pixel outside the image to the edge row/column (the padding would repeat the edge).
+    masked = F.pad(image.unsqueeze(0) * grown.unsqueeze(1), (1, 1, 1, 1))
+    box = mask_boxes(grown).float() + 1.0
     centre = (box[:, :2] + box[:, 2:]) / 2
     half = (box[:, 2:] - box[:, :2]).amax(dim=1, keepdim=True) / 2
     rois = torch.cat(

@@ -23,11 +23,12 @@ def binary_opening(masks: Tensor, size: int) -> Tensor:
     if size <= 1 or masks.numel() == 0:
         return masks
     pad = size // 2
+    rest = size - 1 - pad  # == pad for odd sizes
     m = masks.unsqueeze(1).float()
-    eroded = -F.max_pool2d(
-        -F.pad(m, (pad, size - 1 - pad, pad, size - 1 - pad), value=1.0), size, 1
-    )
-    opened = F.max_pool2d(F.pad(eroded, (pad, size - 1 - pad, pad, size - 1 - pad)), size, 1)
+    eroded = -F.max_pool2d(-F.pad(m, (pad, rest, pad, rest), value=1.0), size, 1)
+    # The dilation uses the reflected window, so an even size does not shift the mask (the
+    # opening stays a subset of its input).
+    opened = F.max_pool2d(F.pad(eroded, (rest, pad, rest, pad)), size, 1)
     return opened.squeeze(1) > 0.5
 
 
@@ -117,7 +118,7 @@ class ExtractInstances(BaseTransform):
         """Cleaned masks ``[N, H, W]`` bool, ids ``[N]`` and tight boxes ``[N, 4]`` (x0, y0,
         x1, y1; max exclusive). Per-id work happens on the id's bounding box only."""
         h, w = seg.shape
-        ids = np.flatnonzero(np.bincount(seg.ravel()))
+        ids = np.unique(seg).astype(np.int64)  # any integer dtype (bincount rejects uint64)
         ids = ids[ids != 0]
         pad = self.opening
         masks = np.zeros((ids.size, h, w), dtype=bool)
@@ -129,7 +130,11 @@ class ExtractInstances(BaseTransform):
             c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + 1 + pad, w)
             m = eq[r0:r1, c0:c1].view(np.uint8)
             if self._kernel is not None:
-                m = cv2.morphologyEx(m, cv2.MORPH_OPEN, self._kernel)
+                # Erode, then dilate with the reflected anchor: cv2's MORPH_OPEN uses one
+                # anchor for both, which shifts the mask by a pixel for even kernel sizes.
+                a = self.opening // 2
+                m = cv2.erode(m, self._kernel, anchor=(a, a))
+                m = cv2.dilate(m, self._kernel, anchor=(self.opening - 1 - a,) * 2)
             if int(cv2.countNonZero(m)) < self.min_pixels:
                 continue
             rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))

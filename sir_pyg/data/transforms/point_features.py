@@ -64,7 +64,11 @@ class AddPointFeatures(ViewTransform):
     def transform_view(self, view: Data, camera: str) -> Data:
         depth = view.depth
         world = backproject(depth, view.intrinsics, view.extrinsics).view(-1, 3)
-        valid = view.mask.flatten(1) & (torch.isfinite(depth) & (depth > 0)).view(1, -1)
+        finite = (torch.isfinite(depth) & (depth > 0)).view(-1)
+        # Zero the invalid pixels' points: 0 · NaN in the weighted sum below would otherwise
+        # turn every object's centroid into NaN as soon as one pixel of the frame is NaN/inf.
+        world = torch.where(finite.unsqueeze(1), world, torch.zeros_like(world))
+        valid = view.mask.flatten(1) & finite.view(1, -1)
         count = valid.sum(dim=1)
         if bool((count == 0).any()):
             bad = [view[c.NAMES][i] for i in (count == 0).nonzero().view(-1).tolist()]
