@@ -387,6 +387,19 @@ def _check_module_k(k: int | None) -> None:
         raise ValueError(f"`k` must be None or an int >= 1, got {k!r}")
 
 
+def _module_k(
+    module: torch.nn.Module, fixed: int | None, given: int | Tensor | None
+) -> int | Tensor:
+    """The constructor's k if set, else the per-graph k given to forward (required then)."""
+    use = fixed if fixed is not None else given
+    if use is None:
+        name = type(module).__name__
+        raise ValueError(
+            f"`k` is required: {name}(k=None) takes the per-graph k from forward(score, batch, k)"
+        )
+    return use
+
+
 # --- modules --------------------------------------------------------------------------------
 
 
@@ -416,13 +429,7 @@ class TopKNodeMask(torch.nn.Module):
         num_graphs: int | None = None,
     ) -> NodeMask:
         """Select the top-k nodes of every graph; ``k`` is required when ``self.k`` is None."""
-        use = self.k if self.k is not None else k
-        if use is None:
-            raise ValueError(
-                "`k` is required: TopKNodeMask(k=None) takes the per-graph k from "
-                "forward(score, batch, k)"
-            )
-        return topk_node_mask(score, batch, use, num_graphs=num_graphs)
+        return topk_node_mask(score, batch, _module_k(self, self.k, k), num_graphs=num_graphs)
 
     def __repr__(self) -> str:
         return f"{self.__class__.__name__}(k={self.k})"
@@ -496,12 +503,7 @@ class RandomNodeMask(torch.nn.Module):
         num_graphs: int | None = None,
     ) -> NodeMask:
         """Draw a random mask; ``k`` is required when ``self.k`` is None."""
-        use = self.k if self.k is not None else k
-        if use is None:
-            raise ValueError(
-                "`k` is required: RandomNodeMask(k=None) takes the per-graph k from "
-                "forward(score, batch, k)"
-            )
+        use = _module_k(self, self.k, k)
         return random_node_mask(score, batch, use, self.generator, num_graphs=num_graphs)
 
     def __repr__(self) -> str:
