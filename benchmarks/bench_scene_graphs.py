@@ -4,7 +4,7 @@ Observations are the project's synthetic ray-cast scenes (a table, robot, grippe
 five cubes), prepared before timing; encoders have random weights (speed does not depend
 on them). Targets (issue "scene graphs"): label+boxes ≥ 2000, +crops ≥ 500, +points ≥ 300.
 
-    python benchmarks/bench_scene_graphs.py [--seconds 5] [--out benchmarks/results/scene_graphs.json]
+    python benchmarks/bench_scene_graphs.py [--seconds 5] [--out results/scene_graphs.json]
 """
 
 from __future__ import annotations
@@ -48,7 +48,10 @@ def main() -> None:
     results = {}
     for name, (mods, views) in CASES.items():
         transform = scene_graph_transform(
-            mods, vocabulary=vocab, crop_encoder=crop_encoder, point_encoder=point_encoder,
+            mods,
+            vocabulary=vocab,
+            crop_encoder=crop_encoder,
+            point_encoder=point_encoder,
             views=views,
         )
         transform(frames[0])  # warm-up
@@ -60,8 +63,12 @@ def main() -> None:
         rate = count / (time.perf_counter() - start)
         results[name] = {"frames_per_s": rate, "frames": count}
         print(f"{name:>22}: {rate:8.1f} frames/s", flush=True)
-    meta = {"command": " ".join(sys.argv), "torch_threads": torch.get_num_threads(),
-            "image_size": 128, "cameras": 2}
+    meta = {
+        "command": " ".join(sys.argv),
+        "torch_threads": torch.get_num_threads(),
+        "image_size": 128,
+        "cameras": 2,
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"meta": meta, "results": results}, indent=1))
     print("\n| configuration | frames/s |\n|---|---|")
