@@ -31,6 +31,9 @@ import numpy as np
 
 from sir_pyg import constants as c
 
+_EYE3 = np.eye(3)
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+
 
 class ObservationError(ValueError):
     """An observation that breaks the contract (the message names camera and field)."""
@@ -185,9 +188,9 @@ def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid
         )
     rot = t[:3, :3]
     if (
-        not np.allclose(rot @ rot.T, np.eye(3), atol=1e-4)
+        float(np.abs(rot @ rot.T - _EYE3).max()) > 1e-4
         or not math.isclose(float(np.linalg.det(rot)), 1.0, abs_tol=1e-4)
-        or not np.allclose(t[3], [0, 0, 0, 1], atol=1e-6)
+        or float(np.abs(t[3] - _LAST_ROW).max()) > 1e-6
     ):
         _fail(
             where, "`extrinsics` must be a rigid transform (orthonormal rotation, last row 0 0 0 1)"

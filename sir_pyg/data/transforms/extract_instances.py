@@ -114,34 +114,51 @@ class ExtractInstances(BaseTransform):
             )
         return views
 
+    def _open_labels(self, seg: np.ndarray) -> np.ndarray:
+        """Per-instance morphological opening of a whole label image in four C passes.
+
+        A pixel survives the erosion of its instance iff the min and max of the labels
+        in its window agree (the window lies inside one instance). A nonzero eroded pixel
+        ``q`` implies its whole window carries ``q``'s label, so a pixel ``p`` is in the
+        opening of its own instance iff some eroded pixel lies in ``p``'s (reflected)
+        window: a binary dilation of the eroded support. Exact, no per-instance loop.
+        """
+        if self._kernel is None:
+            return seg
+        top = int(seg.max(initial=0))
+        work = seg.astype(np.uint16 if top < 65536 else np.float32, copy=False)
+        a = self.opening // 2
+        anchor, reflected = (a, a), (self.opening - 1 - a,) * 2
+        low = cv2.erode(work, self._kernel, anchor=anchor)
+        high = cv2.dilate(work, self._kernel, anchor=anchor)
+        core = ((low == high) & (work != 0)).view(np.uint8)
+        keep = cv2.dilate(core, self._kernel, anchor=reflected).view(bool)
+        return np.where(keep, seg, 0)
+
     def _instances(self, seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Cleaned masks ``[N, H, W]`` bool, ids ``[N]`` and tight boxes ``[N, 4]`` (x0, y0,
-        x1, y1; max exclusive). Per-id work happens on the id's bounding box only."""
+        x1, y1; max exclusive), vectorised over instances."""
         h, w = seg.shape
-        ids = np.unique(seg).astype(np.int64)  # any integer dtype (bincount rejects uint64)
-        ids = ids[ids != 0]
-        pad = self.opening
-        masks = np.zeros((ids.size, h, w), dtype=bool)
-        keep, boxes = [], []
-        for n, i in enumerate(ids):
-            eq = seg == i
-            rows, cols = np.flatnonzero(eq.any(axis=1)), np.flatnonzero(eq.any(axis=0))
-            r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + 1 + pad, h)
-            c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + 1 + pad, w)
-            m = eq[r0:r1, c0:c1].view(np.uint8)
-            if self._kernel is not None:
-                # Erode, then dilate with the reflected anchor: cv2's MORPH_OPEN uses one
-                # anchor for both, which shifts the mask by a pixel for even kernel sizes.
-                a = self.opening // 2
-                m = cv2.erode(m, self._kernel, anchor=(a, a))
-                m = cv2.dilate(m, self._kernel, anchor=(self.opening - 1 - a,) * 2)
-            if int(cv2.countNonZero(m)) < self.min_pixels:
-                continue
-            rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
-            boxes.append((c0 + cols[0], r0 + rows[0], c0 + cols[-1] + 1, r0 + rows[-1] + 1))
-            masks[n, r0:r1, c0:c1] = m.view(bool)
-            keep.append(n)
-        return masks[keep], ids[keep], np.asarray(boxes, dtype=np.int64).reshape(-1, 4)
+        opened = self._open_labels(seg)
+        flat = opened.astype(np.intp, copy=False).ravel()  # validated: ids >= 0
+        counts = np.bincount(flat)
+        counts[0] = 0
+        ids = np.flatnonzero(counts >= self.min_pixels).astype(np.int64)
+        if ids.size == 0:
+            return np.zeros((0, h, w), bool), ids, np.zeros((0, 4), np.int64)
+        # Rows/columns each id occupies, for all ids at once: bincount over (id slot, row).
+        slot = np.full(counts.size, ids.size, dtype=np.intp)
+        slot[ids] = np.arange(ids.size)
+        lab = slot[flat]
+        pix = np.arange(flat.size)
+        kept = lab < ids.size
+        lab, pix = lab[kept], pix[kept]
+        in_row = np.bincount(lab * h + pix // w, minlength=ids.size * h).reshape(-1, h) > 0
+        in_col = np.bincount(lab * w + pix % w, minlength=ids.size * w).reshape(-1, w) > 0
+        y0, y1 = in_row.argmax(1), h - in_row[:, ::-1].argmax(1)
+        x0, x1 = in_col.argmax(1), w - in_col[:, ::-1].argmax(1)
+        masks = opened[None] == ids.reshape(-1, 1, 1).astype(opened.dtype)
+        return masks, ids, np.stack([x0, y0, x1, y1], axis=1).astype(np.int64)
 
     def __repr__(self) -> str:
         return (
