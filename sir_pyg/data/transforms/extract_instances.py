@@ -146,18 +146,10 @@ class ExtractInstances(BaseTransform):
         ids = np.flatnonzero(counts >= self.min_pixels).astype(np.int64)
         if ids.size == 0:
             return np.zeros((0, h, w), bool), ids, np.zeros((0, 4), np.int64)
-        # Rows/columns each id occupies, for all ids at once: bincount over (id slot, row).
-        slot = np.full(counts.size, ids.size, dtype=np.intp)
-        slot[ids] = np.arange(ids.size)
-        lab = slot[flat]
-        pix = np.arange(flat.size)
-        kept = lab < ids.size
-        lab, pix = lab[kept], pix[kept]
-        in_row = np.bincount(lab * h + pix // w, minlength=ids.size * h).reshape(-1, h) > 0
-        in_col = np.bincount(lab * w + pix % w, minlength=ids.size * w).reshape(-1, w) > 0
+        masks = opened[None] == ids.reshape(-1, 1, 1).astype(opened.dtype)
+        in_row, in_col = masks.any(axis=2), masks.any(axis=1)  # [N, H], [N, W]
         y0, y1 = in_row.argmax(1), h - in_row[:, ::-1].argmax(1)
         x0, x1 = in_col.argmax(1), w - in_col[:, ::-1].argmax(1)
-        masks = opened[None] == ids.reshape(-1, 1, 1).astype(opened.dtype)
         return masks, ids, np.stack([x0, y0, x1, y1], axis=1).astype(np.int64)
 
     def __repr__(self) -> str:
