@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import torch
@@ -23,15 +24,21 @@ def backproject(depth: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> Tensor
     OpenCV camera frame (x right, y down, z forward).
     """
     h, w = depth.shape
-    k = intrinsics.to(torch.float64)
-    v, u = torch.meshgrid(
-        torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij"
-    )
-    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)  # [H, W, 3]
-    rays = pix @ torch.linalg.inv(k).T
+    rays = _camera_rays(h, w, tuple(intrinsics.to(torch.float64).flatten().tolist()))
     cam = rays * depth.to(torch.float64).unsqueeze(-1)
     t = extrinsics.to(torch.float64)
     return (cam @ t[:3, :3].T + t[:3, 3]).float()
+
+
+@functools.lru_cache(maxsize=32)
+def _camera_rays(h: int, w: int, k: tuple[float, ...]) -> Tensor:
+    """``K⁻¹ [u, v, 1]ᵀ`` per pixel, ``[H, W, 3]`` float64; cached per camera (fixed cameras
+    reuse it every frame)."""
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij"
+    )
+    pix = torch.stack([u, v, torch.ones_like(u)], dim=-1)
+    return pix @ torch.linalg.inv(torch.tensor(k, dtype=torch.float64).view(3, 3)).T
 
 
 class AddPointFeatures(ViewTransform):
