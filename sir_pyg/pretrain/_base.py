@@ -3,6 +3,7 @@ frozen encoder when training ends."""
 
 from __future__ import annotations
 
+import abc
 import math
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ def _plain(value: Any) -> Any:
     return str(value)
 
 
-class EncoderPretrainModule(L.LightningModule):
+class EncoderPretrainModule(L.LightningModule, abc.ABC):
     """Base of :class:`CropPretrainModule` and :class:`PointPretrainModule`.
 
     Subclasses set :attr:`autoencoder` (with an ``encoder`` and a ``loss(batch...)``) and
@@ -70,9 +71,9 @@ class EncoderPretrainModule(L.LightningModule):
         assert isinstance(encoder, nn.Module)
         return encoder
 
+    @abc.abstractmethod
     def batch_loss(self, batch: Any) -> tuple[Tensor, int]:
         """The loss of ``batch`` and its batch size."""
-        raise NotImplementedError
 
     def training_step(self, batch: Any, batch_idx: int) -> Tensor:
         loss, size = self.batch_loss(batch)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
 import torch
@@ -126,7 +128,11 @@ class ExtractInstances(BaseTransform):
         if self._kernel is None:
             return seg
         top = int(seg.max(initial=0))
-        work = seg.astype(np.uint16 if top < 65536 else np.float32, copy=False)
+        work: np.ndarray[Any, np.dtype[np.uint16 | np.float32]]
+        if top < 65536:
+            work = seg.astype(np.uint16, copy=False)
+        else:  # float32 holds ids exactly up to 2**24
+            work = seg.astype(np.float32, copy=False)
         a = self.opening // 2
         anchor, reflected = (a, a), (self.opening - 1 - a,) * 2
         low = cv2.erode(work, self._kernel, anchor=anchor)
