@@ -14,11 +14,14 @@ from torch import Tensor
 from torch.utils.data import Dataset
 from torch_geometric.data import Data, InMemoryDataset
 from torch_geometric.data.separate import separate
+from torch_geometric.transforms import Compose
 from tqdm.auto import tqdm
 
 from sir_pyg import constants as c
 from sir_pyg.data.hdf5 import DemoReader
+from sir_pyg.data.observation import Observation
 from sir_pyg.data.scene_graph_config import SceneGraphConfig, source_fingerprint
+from sir_pyg.data.transforms import apply_many
 from sir_pyg.text import TextEncoder, make_text_encoder
 from sir_pyg.text.base import EmbeddingCache
 
@@ -65,6 +68,8 @@ class DemoWindowDataset(Dataset):
         stride: use every ``stride``-th step. (default: ``1``)
         cache_dir: where processed samples go (default: ``<path>.cache/`` beside the file).
         progress: show a progress bar while processing. (default: ``True``)
+        frames_per_batch: frames whose nodes go through the frozen encoders together.
+            (default: ``32``)
     """
 
     def __init__(
@@ -76,6 +81,7 @@ class DemoWindowDataset(Dataset):
         stride: int = 1,
         cache_dir: str | Path | None = None,
         progress: bool = True,
+        frames_per_batch: int = 32,
     ) -> None:
         if chunk < 1 or stride < 1:
             raise ValueError(f"`chunk` and `stride` must be >= 1, got {chunk} and {stride}")
@@ -88,6 +94,7 @@ class DemoWindowDataset(Dataset):
         )
         self.chunk = chunk
         self.stride = stride
+        self.frames_per_batch = max(1, frames_per_batch)
         self.cache_dir = Path(cache_dir) if cache_dir else self.path.with_suffix(".cache")
         self.cache_file = self.cache_dir / f"{self.path.stem}-windows-{self._key()}.pt"
         if self.cache_file.is_file():
@@ -130,27 +137,27 @@ class DemoWindowDataset(Dataset):
             for i, (demo, meta) in enumerate(zip(demos, metas)):
                 actions = np.asarray(reader.actions(demo))
                 goal = cache[meta.instruction].view(1, -1).float()
-                for t in range(0, reader.num_steps(demo), self.stride):
-                    where = f"{self.path} {demo} step {t}"
-                    obs = reader.observation(demo, t, cameras=list(self.config.cameras))
-                    try:
-                        out = transform(obs)
-                    except ValueError as err:
-                        raise ValueError(f"{where}: {err}") from err
-                    window, valid = action_chunk(actions, t, self.chunk)
-                    views = {FUSION_KEY: out} if fusion else out
-                    for cam, g in views.items():
-                        g = g.clone()
-                        g[c.ACTION] = torch.from_numpy(window).unsqueeze(0)
-                        g.action_mask = torch.from_numpy(valid).unsqueeze(0)
-                        g[c.GOAL] = goal
-                        g.step = torch.tensor([t])
-                        if "present" in g:
-                            del g.present
-                        graphs.setdefault(cam, []).append(g)
-                    demo_of.append(i)
-                    steps.append(t)
-                    bar.update()
+                steps_of_demo = list(range(0, reader.num_steps(demo), self.stride))
+                for first in range(0, len(steps_of_demo), self.frames_per_batch):
+                    group = steps_of_demo[first : first + self.frames_per_batch]
+                    cams = list(self.config.cameras)
+                    frames = [reader.observation(demo, t, cameras=cams) for t in group]
+                    outputs = self._transform_frames(transform, frames, demo, group)
+                    for t, out in zip(group, outputs):
+                        window, valid = action_chunk(actions, t, self.chunk)
+                        views = {FUSION_KEY: out} if fusion else out
+                        for cam, g in views.items():
+                            g = g.clone()
+                            g[c.ACTION] = torch.from_numpy(window).unsqueeze(0)
+                            g.action_mask = torch.from_numpy(valid).unsqueeze(0)
+                            g[c.GOAL] = goal
+                            g.step = torch.tensor([t])
+                            if "present" in g:
+                                del g.present
+                            graphs.setdefault(cam, []).append(g)
+                        demo_of.append(i)
+                        steps.append(t)
+                    bar.update(len(group))
             bar.close()
         storage = {}
         for cam, items in graphs.items():
@@ -167,6 +174,21 @@ class DemoWindowDataset(Dataset):
             "step": torch.tensor(steps, dtype=torch.long),
             "storage": storage,
         }
+
+    def _transform_frames(
+        self, transform: Compose, frames: list[Observation], demo: str, steps: list[int]
+    ) -> list[Any]:
+        """Graphs of many frames with the encoders batched across them; on bad input, find
+        the frame and raise naming file, demo and step."""
+        try:
+            return apply_many(transform, frames)
+        except ValueError:
+            for t, frame in zip(steps, frames):
+                try:
+                    transform(frame)
+                except ValueError as err:
+                    raise ValueError(f"{self.path} {demo} step {t}: {err}") from err
+            raise
 
     def _load(self, payload: dict[str, Any]) -> None:
         if payload.get("version") != CACHE_VERSION:

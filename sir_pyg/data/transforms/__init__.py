@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from torch import nn
 from torch_geometric.transforms import BaseTransform, Compose
@@ -29,7 +30,7 @@ from sir_pyg.data.transforms.extract_instances import (
 )
 from sir_pyg.data.transforms.label_features import AddLabelFeatures
 from sir_pyg.data.transforms.point_features import AddPointFeatures, backproject
-from sir_pyg.data.transforms.view_transform import ViewTransform
+from sir_pyg.data.transforms.view_transform import EncodedViewTransform, ViewTransform
 from sir_pyg.data.vocabulary import LabelVocabulary
 
 
@@ -83,6 +84,17 @@ def scene_graph_transform(
     return Compose(chain)
 
 
+def apply_many(transform: BaseTransform, samples: list[Any]) -> list[Any]:
+    """Apply ``transform`` (a transform or a ``Compose``) to many samples, letting stages
+    with a ``forward_many`` (the encoder modalities) batch across all of them. Equals
+    ``[transform(s) for s in samples]``."""
+    stages = transform.transforms if isinstance(transform, Compose) else [transform]
+    for stage in stages:
+        many = getattr(stage, "forward_many", None)
+        samples = many(samples) if many is not None else [stage(s) for s in samples]
+    return samples
+
+
 __all__ = [
     "AddBoxFeatures",
     "AddCropFeatures",
@@ -90,10 +102,12 @@ __all__ = [
     "AddPointFeatures",
     "BuildFusionGraph",
     "BuildSplitViewGraphs",
+    "EncodedViewTransform",
     "ExtractInstances",
     "LabelVocabulary",
     "ViewTransform",
     "Views",
+    "apply_many",
     "backproject",
     "binary_dilation",
     "binary_opening",

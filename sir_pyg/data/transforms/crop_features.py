@@ -12,7 +12,7 @@ from torchvision.ops import roi_align
 
 from sir_pyg.data.transforms.box_features import mask_boxes
 from sir_pyg.data.transforms.extract_instances import binary_dilation
-from sir_pyg.data.transforms.view_transform import ViewTransform
+from sir_pyg.data.transforms.view_transform import EncodedViewTransform
 
 
 def extract_crops(rgb: Tensor, masks: Tensor, size: int = 64, dilation: int = 2) -> Tensor:
@@ -55,7 +55,7 @@ def _resolve_encoder(encoder: nn.Module | str | Path) -> nn.Module:
     return load_encoder(encoder)
 
 
-class AddCropFeatures(ViewTransform):
+class AddCropFeatures(EncodedViewTransform):
     """Adds ``x_crop [N, D]``: :func:`extract_crops` encoded by a frozen encoder.
 
     Args:
@@ -67,6 +67,7 @@ class AddCropFeatures(ViewTransform):
     """
 
     requires = ("mask", "rgb")
+    field = "x_crop"
 
     def __init__(
         self, encoder: nn.Module | str | Path, crop_size: int = 64, dilation: int = 2
@@ -75,15 +76,8 @@ class AddCropFeatures(ViewTransform):
         self.crop_size = crop_size
         self.dilation = dilation
 
-    @torch.no_grad()
-    def transform_view(self, view: Data, camera: str) -> Data:
-        crops = extract_crops(view.rgb, view.mask, self.crop_size, self.dilation)
-        if crops.size(0) == 0:
-            dim = int(self.encoder(crops.new_zeros(1, 3, self.crop_size, self.crop_size)).size(1))
-            view.x_crop = crops.new_zeros(0, dim)
-        else:
-            view.x_crop = self.encoder(crops).float()
-        return view
+    def inputs(self, view: Data, camera: str) -> Tensor:
+        return extract_crops(view.rgb, view.mask, self.crop_size, self.dilation)
 
     def __repr__(self) -> str:
         return (

@@ -11,7 +11,8 @@ from torch_geometric.data import Data
 
 from sir_pyg import constants as c
 from sir_pyg.data.transforms.crop_features import _resolve_encoder
-from sir_pyg.data.transforms.view_transform import ViewTransform
+from sir_pyg.data.transforms.extract_instances import Views
+from sir_pyg.data.transforms.view_transform import EncodedViewTransform
 
 
 def backproject(depth: Tensor, intrinsics: Tensor, extrinsics: Tensor) -> Tensor:
@@ -41,7 +42,7 @@ def _camera_rays(h: int, w: int, k: tuple[float, ...]) -> Tensor:
     return pix @ torch.linalg.inv(torch.tensor(k, dtype=torch.float64).view(3, 3)).T
 
 
-class AddPointFeatures(ViewTransform):
+class AddPointFeatures(EncodedViewTransform):
     """Adds ``pos [N, 3]`` (3D centroid of each object's valid depth pixels) and, with an
     encoder, ``x_points [N, D]`` from ``num_points`` sampled points (centroid subtracted).
 
@@ -57,6 +58,7 @@ class AddPointFeatures(ViewTransform):
     """
 
     requires = ("mask", "depth", "intrinsics", "extrinsics")
+    field = "x_points"
 
     def __init__(
         self, encoder: nn.Module | str | Path | None = None, num_points: int = 256, seed: int = 0
@@ -68,7 +70,8 @@ class AddPointFeatures(ViewTransform):
         self.seed = seed
 
     @torch.no_grad()
-    def transform_view(self, view: Data, camera: str) -> Data:
+    def inputs(self, view: Data, camera: str) -> Tensor:
+        """Sets ``pos``; returns the centred sampled points ``[N, P, 3]``."""
         depth = view.depth
         world = backproject(depth, view.intrinsics, view.extrinsics).view(-1, 3)
         finite = (torch.isfinite(depth) & (depth > 0)).view(-1)
@@ -82,17 +85,22 @@ class AddPointFeatures(ViewTransform):
             raise ValueError(f"camera {camera!r}: objects {bad} have no valid depth pixel")
         weights = valid.float()
         view[c.POS] = (weights @ world) / count.unsqueeze(1)
+        if weights.size(0) == 0:
+            return world.new_zeros(0, self.num_points, 3)
+        gen = torch.Generator().manual_seed(self.seed)
+        pick = torch.multinomial(weights, self.num_points, replacement=True, generator=gen)
+        return world[pick] - view[c.POS].unsqueeze(1)  # [N, P, 3]
+
+    def transform_view(self, view: Data, camera: str) -> Data:
+        points = self.inputs(view, camera)
         if self.encoder is not None:
-            n = weights.size(0)
-            if n == 0:
-                dim = int(self.encoder(world.new_zeros(1, self.num_points, 3)).size(1))
-                view.x_points = world.new_zeros(0, dim)
-                return view
-            gen = torch.Generator().manual_seed(self.seed)
-            pick = torch.multinomial(weights, self.num_points, replacement=True, generator=gen)
-            points = world[pick] - view[c.POS].unsqueeze(1)  # [N, P, 3]
-            view.x_points = self.encoder(points).float()
+            view[self.field] = self._encode(points)
         return view
+
+    def forward_many(self, samples: list[Views]) -> list[Views]:
+        if self.encoder is None:  # positions only: nothing to batch
+            return [self(sample) for sample in samples]
+        return super().forward_many(samples)
 
     def __repr__(self) -> str:
         enc = None if self.encoder is None else self.encoder.__class__.__name__

@@ -5,6 +5,8 @@ from __future__ import annotations
 import copy
 from abc import abstractmethod
 
+import torch
+from torch import Tensor, nn
 from torch_geometric.data import Data
 from torch_geometric.transforms import BaseTransform
 
@@ -21,7 +23,8 @@ class ViewTransform(BaseTransform):
     #: Fields a subclass needs from :class:`~sir_pyg.data.transforms.ExtractInstances`.
     requires: tuple[str, ...] = ("mask",)
 
-    def forward(self, data: Views) -> Views:
+    def _copies(self, data: Views) -> Views:
+        """Shallow copies of the views, after checking they carry :attr:`requires`."""
         if not isinstance(data, dict) or not all(isinstance(v, Data) for v in data.values()):
             raise TypeError(
                 f"{self.__class__.__name__} expects the per-view dict made by ExtractInstances, "
@@ -35,9 +38,61 @@ class ViewTransform(BaseTransform):
                     f"{self.__class__.__name__}: view {cam!r} lacks {missing}; run "
                     f"ExtractInstances first and keep it before the graph builder"
                 )
-            out[cam] = self.transform_view(copy.copy(view), cam)
+            out[cam] = copy.copy(view)
         return out
+
+    def forward(self, data: Views) -> Views:
+        return {cam: self.transform_view(view, cam) for cam, view in self._copies(data).items()}
+
+    def forward_many(self, samples: list[Views]) -> list[Views]:
+        """Apply to many samples (subclasses with an encoder batch across them)."""
+        return [self(sample) for sample in samples]
 
     @abstractmethod
     def transform_view(self, view: Data, camera: str) -> Data:
         """Add this transform's fields to ``view`` (a shallow copy) and return it."""
+
+
+class EncodedViewTransform(ViewTransform):
+    """A view transform whose costly part is a frozen encoder over stacked per-node inputs.
+
+    Subclasses implement :meth:`inputs` (per view: the encoder inputs of its nodes, and any
+    cheap fields on the view copy) and name the output field in :attr:`field`.
+    :meth:`forward_many` stacks the inputs of every view of many samples and runs the
+    encoder in chunks of :attr:`batch_size`, so encoders run batched over all nodes of many
+    frames; per sample, :meth:`forward` gives the same result.
+    """
+
+    field: str = ""
+    encoder: nn.Module | None = None
+    batch_size: int = 512
+
+    @abstractmethod
+    def inputs(self, view: Data, camera: str) -> Tensor:
+        """Encoder inputs ``[N, ...]`` of the view's nodes (may set cheap fields on ``view``)."""
+
+    @torch.no_grad()
+    def _encode(self, inputs: Tensor) -> Tensor:
+        if self.encoder is None:
+            raise ValueError(f"{self.__class__.__name__} has no encoder to compute `{self.field}`")
+        if inputs.size(0) == 0:
+            probe = self.encoder(inputs.new_zeros(1, *inputs.shape[1:]))
+            return probe.new_zeros(0, probe.size(1)).float()
+        parts = [self.encoder(chunk).float() for chunk in inputs.split(self.batch_size)]
+        return torch.cat(parts)
+
+    def transform_view(self, view: Data, camera: str) -> Data:
+        view[self.field] = self._encode(self.inputs(view, camera))
+        return view
+
+    def forward_many(self, samples: list[Views]) -> list[Views]:
+        copies = [self._copies(sample) for sample in samples]
+        stacked = [self.inputs(view, cam) for sample in copies for cam, view in sample.items()]
+        if not stacked:
+            return copies
+        features = self._encode(torch.cat(stacked)).split([len(t) for t in stacked])
+        it = iter(features)
+        for sample in copies:
+            for view in sample.values():
+                view[self.field] = next(it)
+        return copies
