@@ -3,7 +3,7 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-EXTRAS ?= dev,text,clip
+EXTRAS ?= dev,text,clip,sim
 STAMP := $(VENV)/.sir_pyg-installed-$(EXTRAS)
 PYTEST_ARGS ?=
 

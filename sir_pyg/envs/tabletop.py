@@ -1,0 +1,298 @@
+"""A robosuite tabletop scene: a Panda on a table among coloured primitive objects.
+
+:class:`TabletopEnv` adapts the structure of robosuite's ``Lift`` to several named objects
+(:class:`ObjectSpec`), placed without overlaps by robosuite's ``UniformRandomSampler``
+(seeded through robosuite's ``seed``), and two fixed cameras left and right of the table
+(:data:`FIXED_CAMERAS`). Rendering is done here, not through robosuite's observables, so an
+observation costs render time only when one is asked for (:meth:`TabletopEnv.render_frames`):
+
+- RGB and depth in one pass, geom-level segmentation in a second pass;
+- images flipped to top row first; depth converted to metric z-depth (metres);
+- geom ids mapped to instance ids with a numpy lookup table built once per model
+  (:class:`SegmentationTable`): each object's geoms → the object's name, the arm (and its
+  mount) → ``"robot"``, the gripper → ``"gripper"``, the table → ``"table"``; floor and walls
+  → background ``0`` unless ``floor_as_node=True`` (then ``"floor"``);
+- multisampling, shadows and reflections off.
+
+Import this module only after ``MUJOCO_GL`` is set (:func:`sir_pyg.envs.make_env.make_env`
+does that).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+from robosuite.environments.manipulation.manipulation_env import ManipulationEnv
+from robosuite.models.arenas import TableArena
+from robosuite.models.objects import MujocoObject
+from robosuite.models.tasks import ManipulationTask
+from robosuite.utils.camera_utils import get_real_depth_map
+from robosuite.utils.placement_samplers import UniformRandomSampler
+
+from sir_pyg.envs.scene import (
+    CAMERA_FOVY,
+    FIXED_CAMERAS,
+    FLOOR,
+    GRIPPER,
+    ROBOT,
+    SCENE_OBJECTS,
+    TABLE,
+    ObjectSpec,
+)
+
+
+def look_at_quat(pos: Sequence[float], target: Sequence[float]) -> np.ndarray:
+    """MuJoCo camera quaternion ``(w, x, y, z)`` at ``pos`` looking at ``target``.
+
+    MuJoCo cameras look down their −z axis with +y up.
+    """
+    p, t = np.asarray(pos, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    forward = (t - p) / np.linalg.norm(t - p)
+    right = np.cross(forward, np.array([0.0, 0.0, 1.0]))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    rot = np.stack([right, up, -forward], axis=1)  # columns: camera x, y, z in world
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, rot.flatten())
+    return quat
+
+
+class SegmentationTable:
+    """Geom id → contiguous instance id lookup, built once per MuJoCo model.
+
+    Attributes:
+        names: instance names in id order (id ``i + 1`` is ``names[i]``).
+        lut: ``[ngeom + 1]`` int32; index ``g + 1`` holds geom ``g``'s instance id
+            (index 0 is for "no geom", i.e. background).
+    """
+
+    def __init__(
+        self, model: mujoco.MjModel, objects: Sequence[MujocoObject], floor_as_node: bool
+    ) -> None:
+        obj_roots = {
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, o.root_body): o.name for o in objects
+        }
+        table_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "table")
+        self.names: list[str] = [ROBOT, GRIPPER, TABLE] + [o.name for o in objects]
+        if floor_as_node:
+            self.names.append(FLOOR)
+        ids = {n: i + 1 for i, n in enumerate(self.names)}
+        lut = np.zeros(model.ngeom + 1, dtype=np.int32)
+        for g in range(model.ngeom):
+            body = int(model.geom_bodyid[g])
+            root = int(model.body_rootid[body])
+            bname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body) or ""
+            name: str | None
+            if root in obj_roots:
+                name = obj_roots[root]
+            elif bname.startswith("gripper"):
+                name = GRIPPER
+            elif bname.startswith("robot") or "mount" in bname:
+                name = ROBOT
+            elif root == table_body or bname.startswith("table"):
+                name = TABLE
+            elif body == 0:
+                name = FLOOR if floor_as_node else None
+            else:
+                name = None
+            lut[g + 1] = ids[name] if name is not None else 0
+        self.lut = lut
+
+    @property
+    def id_to_name(self) -> dict[int, str]:
+        """Instance id (1..K) → name."""
+        return {i + 1: n for i, n in enumerate(self.names)}
+
+    def map(self, seg: np.ndarray) -> np.ndarray:
+        """``[H, W, 2]`` (objtype, objid) render → ``[H, W]`` int32 instance ids."""
+        geom = np.where(seg[..., 0] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 1], -1)
+        return self.lut[geom + 1]
+
+
+class TabletopEnv(ManipulationEnv):
+    """A Panda on a table with named primitive objects and left/right fixed cameras.
+
+    Args:
+        objects: the objects to place (names must be unique).
+        placement_range: ``(x_half, y_half)`` of the placement region around the table
+            centre, metres.
+        floor_as_node: give floor and walls the instance name ``"floor"`` (default:
+            background ``0``).
+        seed: robosuite's seed (placements and robot initialisation noise).
+        **kwargs: passed to :class:`ManipulationEnv` (robots default to ``"Panda"``).
+    """
+
+    def __init__(
+        self,
+        objects: Sequence[ObjectSpec] = SCENE_OBJECTS,
+        placement_range: tuple[float, float] = (0.16, 0.22),
+        floor_as_node: bool = False,
+        table_full_size: tuple[float, float, float] = (0.8, 0.8, 0.05),
+        seed: int | None = None,
+        **kwargs: object,
+    ) -> None:
+        names = [o.name for o in objects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"object names must be unique, got {names}")
+        self.object_specs = tuple(objects)
+        self.placement_range = placement_range
+        self.floor_as_node = floor_as_node
+        self.table_full_size = table_full_size
+        self.table_offset = np.array((0.0, 0.0, 0.8))
+        self._seg_table: SegmentationTable | None = None
+        self._seg_model: object = None
+        kwargs.setdefault("robots", "Panda")
+        kwargs.setdefault("hard_reset", False)
+        kwargs.setdefault("use_camera_obs", False)
+        super().__init__(seed=seed, **kwargs)
+
+    # -- model -------------------------------------------------------------------------
+    def _load_model(self) -> None:
+        super()._load_model()
+        robot = self.robots[0]
+        robot.robot_model.set_base_xpos(
+            robot.robot_model.base_xpos_offset["table"](self.table_full_size[0])
+        )
+        arena = TableArena(
+            table_full_size=self.table_full_size,
+            table_friction=(1.0, 5e-3, 1e-4),
+            table_offset=self.table_offset,
+        )
+        arena.set_origin([0, 0, 0])
+        for cam, (pos, target) in FIXED_CAMERAS.items():
+            arena.set_camera(cam, pos, look_at_quat(pos, target), {"fovy": f"{CAMERA_FOVY:g}"})
+        self.objects = [spec.build() for spec in self.object_specs]
+        self.placement_initializer = UniformRandomSampler(
+            name="ObjectSampler",
+            mujoco_objects=self.objects,
+            x_range=[-self.placement_range[0], self.placement_range[0]],
+            y_range=[-self.placement_range[1], self.placement_range[1]],
+            rotation=None,
+            rotation_axis="z",
+            ensure_object_boundary_in_range=True,
+            ensure_valid_placement=True,
+            reference_pos=self.table_offset,
+            z_offset=0.002,
+            rng=self.rng,
+        )
+        self.model = ManipulationTask(
+            mujoco_arena=arena,
+            mujoco_robots=[r.robot_model for r in self.robots],
+            mujoco_objects=self.objects,
+        )
+
+    def _initialize_sim(self, xml_string: str | None = None) -> None:
+        super()._initialize_sim(xml_string)
+        self.sim.model._model.vis.quality.offsamples = 0  # no multisampling
+
+    def _setup_references(self) -> None:
+        super()._setup_references()
+        self.object_body_ids = {
+            o.name: self.sim.model.body_name2id(o.root_body) for o in self.objects
+        }
+
+    def _reset_internal(self) -> None:
+        super()._reset_internal()
+        if not self.deterministic_reset:
+            for pos, quat, obj in self.placement_initializer.sample().values():
+                self.sim.data.set_joint_qpos(
+                    obj.joints[0], np.concatenate([np.asarray(pos), np.asarray(quat)])
+                )
+
+    def reseed(self, seed: int) -> None:
+        """Restart the random stream of placements and robot noise from ``seed``."""
+        self.rng = np.random.default_rng(seed)
+        self.placement_initializer.rng = self.rng
+
+    def reward(self, action: object = None) -> float:
+        """Sparse reward: always 0 here; tasks define success (:mod:`sir_pyg.envs.tasks`)."""
+        return 0.0
+
+    # -- state -------------------------------------------------------------------------
+    @property
+    def table_height(self) -> float:
+        """World z of the table top."""
+        return float(self.table_offset[2])
+
+    def object_pos(self, name: str) -> np.ndarray:
+        """World position of an object's body."""
+        return np.array(self.sim.data.body_xpos[self.object_body_ids[name]])
+
+    def object_quat(self, name: str) -> np.ndarray:
+        """World orientation ``(w, x, y, z)`` of an object's body."""
+        return np.array(self.sim.data.body_xquat[self.object_body_ids[name]])
+
+    def spec(self, name: str) -> ObjectSpec:
+        """The :class:`ObjectSpec` of an object."""
+        for s in self.object_specs:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+    @property
+    def eef_pos(self) -> np.ndarray:
+        """World position of the gripper's grip site."""
+        robot = self.robots[0]
+        return np.array(self.sim.data.site_xpos[robot.eef_site_id[robot.arms[0]]])
+
+    @property
+    def gripper_qpos(self) -> np.ndarray:
+        """Finger joint positions."""
+        robot = self.robots[0]
+        idx = robot._ref_gripper_joint_pos_indexes[robot.arms[0]]
+        return np.array(self.sim.data.qpos[idx])
+
+    # -- rendering ---------------------------------------------------------------------
+    @property
+    def segmentation_table(self) -> SegmentationTable:
+        """The geom → instance table of the current model (rebuilt after a hard reset)."""
+        model = self.sim.model._model
+        if self._seg_table is None or self._seg_model is not model:
+            self._seg_table = SegmentationTable(model, self.objects, self.floor_as_node)
+            self._seg_model = model
+        return self._seg_table
+
+    def camera_exists(self, camera: str) -> bool:
+        """Whether the model has a camera of that name."""
+        return mujoco.mj_name2id(self.sim.model._model, mujoco.mjtObj.mjOBJ_CAMERA, camera) >= 0
+
+    def camera_matrices(
+        self, camera: str, height: int, width: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(K, T)``: intrinsics of the top-row-first image and the camera-to-world
+        transform in the OpenCV camera frame."""
+        model, data = self.sim.model._model, self.sim.data._data
+        cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        f = 0.5 * height / np.tan(np.deg2rad(model.cam_fovy[cid]) / 2.0)
+        K = np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0, 0, 1.0]])
+        T = np.eye(4)
+        T[:3, :3] = data.cam_xmat[cid].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+        T[:3, 3] = data.cam_xpos[cid]
+        return K, T
+
+    def _tune_render_context(self) -> None:
+        ctx = self.sim._render_context_offscreen
+        if ctx is None:
+            raise RuntimeError("this environment was created without an offscreen renderer")
+        flags = ctx.scn.flags
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = 0
+        ctx.vopt.sitegroup[:] = 0  # sites (grip markers) would occlude in segmentation
+
+    def render_view(
+        self, camera: str, height: int, width: int
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(rgb uint8 [H,W,3], depth float32 metres [H,W], instance ids int32 [H,W])``,
+        top row first."""
+        self._tune_render_context()
+        rgb, depth = self.sim.render(camera_name=camera, width=width, height=height, depth=True)
+        seg = self.sim.render(camera_name=camera, width=width, height=height, segmentation=True)
+        depth_m = get_real_depth_map(self.sim, depth)
+        return (
+            np.ascontiguousarray(rgb[::-1]),
+            np.ascontiguousarray(depth_m[::-1], dtype=np.float32),
+            np.ascontiguousarray(self.segmentation_table.map(seg[::-1])),
+        )
