@@ -7,6 +7,7 @@ robosuite OSC_POSE deltas in ``[-1, 1]`` (1 ↔ 5 cm position change per step), 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -98,3 +99,19 @@ def run_lift_episode(env: TabletopTask, seed: int, max_steps: int = 200, **exper
         if done:
             break
     return False
+
+
+#: Scripted expert episode runner per task family (each: env, seed, max_steps, **kw) -> success.
+EXPERTS: dict[str, Callable[..., bool]] = {"lift": run_lift_episode}
+
+
+def run_expert_episode(env: TabletopTask, seed: int, max_steps: int = 200, **expert: float) -> bool:
+    """One physics-only scripted episode of ``env``'s task family from ``reset(seed)``.
+
+    Raises:
+        ValueError: when the family has no scripted expert (names the ones that do).
+    """
+    family = env.spec.family
+    if family not in EXPERTS:
+        raise ValueError(f"no scripted expert for task family {family!r}; have {sorted(EXPERTS)}")
+    return EXPERTS[family](env, seed, max_steps, **expert)
