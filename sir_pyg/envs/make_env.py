@@ -25,6 +25,7 @@ from sir_pyg.envs.scene import (
     DISTRACTOR_OBJECTS,
     EYE_IN_HAND,
     FIXED_CAMERAS,
+    SCENE_MARKS,
     SCENE_OBJECTS,
 )
 from sir_pyg.envs.tasks import TaskSpec, get_task
@@ -242,6 +243,7 @@ def make_env(
     try:
         env = TabletopEnv(
             objects=SCENE_OBJECTS + DISTRACTOR_OBJECTS[:distractors],
+            marks=tuple(m for m in SCENE_MARKS if m.name in spec.scene_marks),
             floor_as_node=floor_as_node,
             seed=seed,
             has_renderer=False,

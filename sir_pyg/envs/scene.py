@@ -84,3 +84,33 @@ DISTRACTOR_OBJECTS: tuple[ObjectSpec, ...] = (
     ObjectSpec("teal_ball", "ball", (0.0, 0.5, 0.5, 1.0), (0.02,)),
     ObjectSpec("lime_cylinder", "cylinder", (0.6, 0.95, 0.2, 1.0), (0.018, 0.025)),
 )
+
+
+@dataclass(frozen=True)
+class MarkSpec:
+    """A flat, visual-only target region on the table (no collision; a node of its own).
+
+    Attributes:
+        name: instance name, e.g. ``"purple_mark"`` (also the MuJoCo body name).
+        rgba: colour.
+        center: ``(x, y)`` of the centre relative to the table centre, metres.
+        half_size: half side of the square region, metres.
+    """
+
+    name: str
+    rgba: tuple[float, float, float, float]
+    center: tuple[float, float]
+    half_size: float = 0.05
+
+    @property
+    def phrase(self) -> str:
+        """The name as words: ``"purple_mark"`` → ``"purple mark"``."""
+        return self.name.replace("_", " ")
+
+
+#: Marked regions beside the objects' placement region (``y`` beyond ±0.22 m), present in
+#: the scenes of the tasks that name a mark.
+SCENE_MARKS: tuple[MarkSpec, ...] = (
+    MarkSpec("purple_mark", (0.55, 0.2, 0.75, 1.0), (0.0, 0.30)),
+    MarkSpec("navy_mark", (0.1, 0.1, 0.45, 1.0), (0.0, -0.30)),
+)

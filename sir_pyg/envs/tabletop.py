@@ -10,7 +10,8 @@ observation costs render time only when one is asked for (:meth:`TabletopEnv.ren
 - images flipped to top row first; depth converted to metric z-depth (metres);
 - geom ids mapped to instance ids with a numpy lookup table built once per model
   (:class:`SegmentationTable`): each object's geoms → the object's name, the arm (and its
-  mount) → ``"robot"``, the gripper → ``"gripper"``, the table → ``"table"``; floor and walls
+  mount) → ``"robot"``, the gripper → ``"gripper"``, the table → ``"table"``, each marked
+  region (:class:`MarkSpec`, visual only) → its name; floor and walls
   → background ``0`` unless ``floor_as_node=True`` (then ``"floor"``);
 - multisampling, shadows and reflections off.
 
@@ -29,6 +30,7 @@ from robosuite.models.arenas import TableArena
 from robosuite.models.objects import MujocoObject
 from robosuite.models.tasks import ManipulationTask
 from robosuite.utils.camera_utils import get_real_depth_map
+from robosuite.utils.mjcf_utils import new_body, new_geom
 from robosuite.utils.placement_samplers import UniformRandomSampler
 
 from sir_pyg.envs.scene import (
@@ -39,6 +41,7 @@ from sir_pyg.envs.scene import (
     ROBOT,
     SCENE_OBJECTS,
     TABLE,
+    MarkSpec,
     ObjectSpec,
 )
 
@@ -69,13 +72,18 @@ class SegmentationTable:
     """
 
     def __init__(
-        self, model: mujoco.MjModel, objects: Sequence[MujocoObject], floor_as_node: bool
+        self,
+        model: mujoco.MjModel,
+        objects: Sequence[MujocoObject],
+        floor_as_node: bool,
+        marks: Sequence[str] = (),
     ) -> None:
         obj_roots = {
             mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, o.root_body): o.name for o in objects
         }
         table_body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "table")
-        self.names: list[str] = [ROBOT, GRIPPER, TABLE] + [o.name for o in objects]
+        self.names: list[str] = [ROBOT, GRIPPER, TABLE] + [o.name for o in objects] + list(marks)
+        mark_set = set(marks)
         if floor_as_node:
             self.names.append(FLOOR)
         ids = {n: i + 1 for i, n in enumerate(self.names)}
@@ -87,6 +95,8 @@ class SegmentationTable:
             name: str | None
             if root in obj_roots:
                 name = obj_roots[root]
+            elif bname in mark_set:
+                name = bname
             elif bname.startswith("gripper"):
                 name = GRIPPER
             elif bname.startswith("robot") or "mount" in bname:
@@ -120,6 +130,7 @@ class TabletopEnv(ManipulationEnv):
             centre, metres.
         floor_as_node: give floor and walls the instance name ``"floor"`` (default:
             background ``0``).
+        marks: flat visual-only target regions on the table (default: none).
         seed: robosuite's seed (placements and robot initialisation noise).
         **kwargs: passed to :class:`ManipulationEnv` (robots default to ``"Panda"``).
     """
@@ -130,6 +141,7 @@ class TabletopEnv(ManipulationEnv):
         placement_range: tuple[float, float] = (0.16, 0.22),
         floor_as_node: bool = False,
         table_full_size: tuple[float, float, float] = (0.8, 0.8, 0.05),
+        marks: Sequence[MarkSpec] = (),
         seed: int | None = None,
         **kwargs: object,
     ) -> None:
@@ -137,6 +149,9 @@ class TabletopEnv(ManipulationEnv):
         if len(set(names)) != len(names):
             raise ValueError(f"object names must be unique, got {names}")
         self.object_specs = tuple(objects)
+        self.mark_specs = tuple(marks)
+        if len({m.name for m in self.mark_specs} | set(names)) != len(names) + len(marks):
+            raise ValueError(f"mark names must be unique and differ from the objects': {marks}")
         self.placement_range = placement_range
         self.floor_as_node = floor_as_node
         self.table_full_size = table_full_size
@@ -163,6 +178,28 @@ class TabletopEnv(ManipulationEnv):
         arena.set_origin([0, 0, 0])
         for cam, (pos, target) in FIXED_CAMERAS.items():
             arena.set_camera(cam, pos, look_at_quat(pos, target), {"fovy": f"{CAMERA_FOVY:g}"})
+        for mark in self.mark_specs:
+            half = mark.half_size
+            body = new_body(
+                name=mark.name,
+                pos=(
+                    self.table_offset[0] + mark.center[0],
+                    self.table_offset[1] + mark.center[1],
+                    self.table_offset[2] + 0.0005,
+                ),
+            )
+            body.append(
+                new_geom(
+                    name=f"{mark.name}_g0",
+                    type="box",
+                    size=(half, half, 0.0005),
+                    group=1,
+                    rgba=mark.rgba,
+                    contype=0,
+                    conaffinity=0,
+                )
+            )
+            arena.worldbody.append(body)
         self.objects = [spec.build() for spec in self.object_specs]
         self.placement_initializer = UniformRandomSampler(
             name="ObjectSampler",
@@ -224,6 +261,23 @@ class TabletopEnv(ManipulationEnv):
         """World orientation ``(w, x, y, z)`` of an object's body."""
         return np.array(self.sim.data.body_xquat[self.object_body_ids[name]])
 
+    def mark(self, name: str) -> MarkSpec:
+        """The :class:`MarkSpec` of a marked region."""
+        for m in self.mark_specs:
+            if m.name == name:
+                return m
+        raise KeyError(name)
+
+    def mark_center(self, name: str) -> np.ndarray:
+        """World ``(x, y, z)`` of a mark's centre on the table top."""
+        c = self.mark(name).center
+        return self.table_offset + np.array([c[0], c[1], 0.0])
+
+    def gripper_touches(self, name: str) -> bool:
+        """Whether any gripper geom is in contact with the object ``name``."""
+        obj = next(o for o in self.objects if o.name == name)
+        return bool(self.check_contact(self.robots[0].gripper, obj))
+
     def spec(self, name: str) -> ObjectSpec:
         """The :class:`ObjectSpec` of an object."""
         for s in self.object_specs:
@@ -250,7 +304,9 @@ class TabletopEnv(ManipulationEnv):
         """The geom → instance table of the current model (rebuilt after a hard reset)."""
         model = self.sim.model._model
         if self._seg_table is None or self._seg_model is not model:
-            self._seg_table = SegmentationTable(model, self.objects, self.floor_as_node)
+            self._seg_table = SegmentationTable(
+                model, self.objects, self.floor_as_node, [m.name for m in self.mark_specs]
+            )
             self._seg_model = model
         return self._seg_table
 

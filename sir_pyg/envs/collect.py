@@ -1,0 +1,556 @@
+"""Collect scripted-expert demos into a robomimic-layout HDF5 file (resumable).
+
+Two phases, as robosuite's cost dictates (physics ~70 steps/s, rendering two cameras a few
+steps/s):
+
+1. **Physics only**: each episode runs the task family's scripted expert
+   (:func:`sir_pyg.envs.experts.run_expert_episode`) on an env made with ``render=False``,
+   recording every action and the flattened sim state *before* it (``get_state()``), so step
+   ``t``'s observation shows the state action ``t`` was taken in. Only successful episodes
+   are kept; a failed attempt is counted and the slot retried with the next attempt's seed
+   (at most ``max_attempts`` times).
+2. **Re-render**: every saved state is restored (``reset(seed)`` then ``set_state`` and
+   ``observation()``) in ``workers`` processes (``spawn`` context, each with its own
+   ``render=True`` env). Results come back to the parent, which alone writes, one complete
+   and flushed demo at a time (:class:`~sir_pyg.data.hdf5.DemoWriter`): a killed run keeps
+   every finished demo.
+
+Seeds: demo slot ``episode`` (``0 .. demos_per_task-1``) of ``task`` uses
+:func:`episode_seed` ``(task, episode, attempt, seed)``, a hash of the four numbers mapped
+into ``[COLLECTION_SEED_OFFSET, 2**31)``. Evaluation uses seeds below
+:data:`COLLECTION_SEED_OFFSET` (``1_000_000``), so training demos never share an initial
+scene with an evaluation episode, and a slot always yields the same demo whatever the task
+list or the order of collection.
+
+Resuming: each demo's ``ep_meta`` carries ``task``, ``episode``, ``attempt`` and ``seed``. On
+start the file's ``(task, episode)`` pairs are read and skipped; re-running the same command
+continues where a killed run stopped (or adds slots when ``demos_per_task`` grows).
+
+CLI::
+
+    python -m sir_pyg.envs.collect --out data/demos.hdf5 \\
+        --tasks lift_red_cube lift_blue_cylinder --demos-per-task 5 --workers 2
+    python -m sir_pyg.envs.collect --out data/demos.hdf5 --tasks all
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import sys
+import time
+import zlib
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+
+from sir_pyg.data.hdf5 import DemoReader, DemoWriter
+from sir_pyg.data.observation import Observation
+from sir_pyg.envs.make_env import CAMERAS, DEFAULT_CAMERAS, TabletopTask, ensure_gl_backend
+from sir_pyg.envs.tasks import TASKS, get_task
+
+__all__ = [
+    "COLLECTION_SEED_OFFSET",
+    "CollectionReport",
+    "Episode",
+    "TaskCounts",
+    "collect",
+    "episode_seed",
+    "main",
+    "resolve_tasks",
+]
+
+#: Collection seeds are ``>=`` this; evaluation episodes use seeds below it.
+COLLECTION_SEED_OFFSET = 1_000_000
+#: ``env_args["env_name"]`` of files written here.
+ENV_NAME = "sir_pyg_tabletop"
+#: Default demos per task of the CLI: 5 tasks × 20 demos, about 8 minutes on 2 cores at 128²
+#: (measured ~12 demos/min with 1 or 2 workers); raise it with ``--demos-per-task``.
+CLI_DEFAULT_DEMOS_PER_TASK = 20
+
+
+def episode_seed(task: str, episode: int, attempt: int = 0, seed: int = 0) -> int:
+    """The reset/noise seed of attempt ``attempt`` at demo slot ``episode`` of ``task``.
+
+    Deterministic in its arguments, independent of the task list, and in
+    ``[COLLECTION_SEED_OFFSET, 2**31)`` (disjoint from evaluation seeds below the offset).
+    """
+    if min(episode, attempt, seed) < 0:
+        raise ValueError(f"episode, attempt and seed must be >= 0, got {episode, attempt, seed}")
+    ss = np.random.SeedSequence([seed, zlib.crc32(task.encode()), episode, attempt])
+    word = int(ss.generate_state(1, np.uint32)[0])
+    return COLLECTION_SEED_OFFSET + word % (2**31 - COLLECTION_SEED_OFFSET)
+
+
+@dataclass
+class Episode:
+    """One successful physics-only expert episode (``T`` steps).
+
+    Attributes:
+        task: task id.
+        episode: demo slot index within the task.
+        attempt: which attempt at the slot succeeded.
+        seed: the ``reset``/expert-noise seed.
+        actions: ``[T, Da]`` actions.
+        states: ``[T, S]`` flattened sim states, ``states[t]`` taken before ``actions[t]``.
+    """
+
+    task: str
+    episode: int
+    attempt: int
+    seed: int
+    actions: np.ndarray
+    states: np.ndarray
+
+
+@dataclass
+class TaskCounts:
+    """Per-task outcome of one :func:`collect` run.
+
+    Attributes:
+        written: demos written by this run.
+        failed: failed expert attempts (not written).
+        skipped: slots already in the file (from an earlier run).
+        missing: slots that failed ``max_attempts`` times and stay empty.
+    """
+
+    written: int = 0
+    failed: int = 0
+    skipped: int = 0
+    missing: int = 0
+
+
+@dataclass
+class CollectionReport:
+    """What :func:`collect` did; ``str(report)`` is a table.
+
+    Attributes:
+        out: the HDF5 file.
+        tasks: task id → :class:`TaskCounts`.
+        wall_time_s: total seconds.
+        physics_time_s: seconds of phase 1 (expert rollouts).
+        render_time_s: seconds of phase 2 (re-rendering and writing).
+        workers: rendering processes.
+    """
+
+    out: Path
+    tasks: dict[str, TaskCounts] = field(default_factory=dict)
+    wall_time_s: float = 0.0
+    physics_time_s: float = 0.0
+    render_time_s: float = 0.0
+    workers: int = 1
+
+    @property
+    def written(self) -> int:
+        return sum(c.written for c in self.tasks.values())
+
+    @property
+    def failed(self) -> int:
+        return sum(c.failed for c in self.tasks.values())
+
+    @property
+    def skipped(self) -> int:
+        return sum(c.skipped for c in self.tasks.values())
+
+    @property
+    def missing(self) -> int:
+        return sum(c.missing for c in self.tasks.values())
+
+    @property
+    def demos_per_minute(self) -> float:
+        """Demos written per minute of wall time."""
+        return 60.0 * self.written / self.wall_time_s if self.wall_time_s > 0 else 0.0
+
+    def format_table(self) -> str:
+        """A plain-text table: one row per task, then the totals and timings."""
+        width = max([len("task"), len("total"), *(len(t) for t in self.tasks)])
+        head = f"{'task':<{width}}  {'written':>7}  {'failed':>6}  {'skipped':>7}  {'missing':>7}"
+        lines = [head, "-" * len(head)]
+        rows = [*self.tasks.items(), ("total", self._totals())]
+        for i, (name, cnt) in enumerate(rows):
+            if i == len(rows) - 1:
+                lines.append("-" * len(head))
+            lines.append(
+                f"{name:<{width}}  {cnt.written:>7}  {cnt.failed:>6}  {cnt.skipped:>7}  "
+                f"{cnt.missing:>7}"
+            )
+        lines.append(
+            f"{self.out}: wall {self.wall_time_s:.1f} s (physics {self.physics_time_s:.1f} s, "
+            f"render+write {self.render_time_s:.1f} s), {self.workers} worker(s), "
+            f"{self.demos_per_minute:.1f} demos/min"
+        )
+        return "\n".join(lines)
+
+    def _totals(self) -> TaskCounts:
+        return TaskCounts(self.written, self.failed, self.skipped, self.missing)
+
+    def __str__(self) -> str:
+        return self.format_table()
+
+
+# --- phase 1: physics-only expert rollouts -------------------------------------------------
+
+
+class _RecordingEnv:
+    """A proxy of a :class:`TabletopTask` that records ``(state, action)`` at every step.
+
+    ``reset`` clears the record; ``step`` stores ``get_state()`` (before the action) and the
+    action, then delegates. Everything else is the wrapped env's.
+    """
+
+    def __init__(self, env: TabletopTask) -> None:
+        self._env = env
+        self.actions: list[np.ndarray] = []
+        self.states: list[np.ndarray] = []
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._env, name)
+
+    def reset(self, seed: int | None = None, observe: bool | None = None) -> Observation | None:
+        self.actions.clear()
+        self.states.clear()
+        return self._env.reset(seed=seed, observe=observe)
+
+    def step(
+        self, action: np.ndarray, observe: bool | None = None
+    ) -> tuple[Observation | None, float, bool, dict[str, Any]]:
+        self.states.append(self._env.get_state().copy())
+        self.actions.append(np.array(action, dtype=np.float64, copy=True))
+        return self._env.step(action, observe=observe)
+
+
+def _run_slot(
+    env: TabletopTask,
+    task: str,
+    episode: int,
+    seed: int,
+    noise: float,
+    max_steps: int,
+    max_attempts: int,
+) -> tuple[Episode | None, int]:
+    """Attempts at one slot until one succeeds: ``(episode or None, failed attempts)``."""
+    from sir_pyg.envs.experts import run_expert_episode
+
+    rec = _RecordingEnv(env)
+    for attempt in range(max_attempts):
+        s = episode_seed(task, episode, attempt, seed)
+        kw = {"noise": noise} if noise else {}
+        ok = run_expert_episode(cast(TabletopTask, rec), s, max_steps, **kw)
+        if ok and rec.actions:
+            return (
+                Episode(task, episode, attempt, s, np.stack(rec.actions), np.stack(rec.states)),
+                attempt,
+            )
+    return None, max_attempts
+
+
+# --- phase 2: re-rendering -----------------------------------------------------------------
+
+
+class _Renderer:
+    """Rendering envs (one per task, made lazily) that turn an :class:`Episode` into frames."""
+
+    def __init__(self, cameras: Sequence[str], image_size: int) -> None:
+        self.cameras = tuple(cameras)
+        self.image_size = image_size
+        self.envs: dict[str, TabletopTask] = {}
+
+    def env(self, task: str) -> TabletopTask:
+        if task not in self.envs:
+            from sir_pyg.envs.make_env import make_env
+
+            self.envs[task] = make_env(
+                task, seed=0, cameras=self.cameras, image_size=self.image_size, render=True
+            )
+        return self.envs[task]
+
+    def render(self, ep: Episode) -> list[Observation]:
+        """Observations at every saved state of ``ep`` (after ``reset(ep.seed)``)."""
+        env = self.env(ep.task)
+        env.reset(seed=ep.seed, observe=False)
+        out = []
+        for state in ep.states:
+            env.set_state(state)
+            out.append(env.observation())
+        return out
+
+    def close(self) -> None:
+        for env in self.envs.values():
+            env.close()
+        self.envs.clear()
+
+
+_WORKER: _Renderer | None = None
+
+
+def _init_worker(cameras: Sequence[str], image_size: int) -> None:
+    global _WORKER
+    ensure_gl_backend()
+    _WORKER = _Renderer(cameras, image_size)
+
+
+def _render_job(ep: Episode) -> tuple[Episode, list[Observation]]:
+    assert _WORKER is not None, "worker not initialised"
+    return ep, _WORKER.render(ep)
+
+
+def _rendered(
+    episodes: list[Episode], cameras: Sequence[str], image_size: int, workers: int
+) -> Iterator[tuple[Episode, list[Observation]]]:
+    """``(episode, observations)`` in the order of ``episodes``."""
+    if not episodes:
+        return
+    if workers <= 1:
+        renderer = _Renderer(cameras, image_size)
+        try:
+            for ep in episodes:
+                yield ep, renderer.render(ep)
+        finally:
+            renderer.close()
+        return
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(
+        min(workers, len(episodes)), initializer=_init_worker, initargs=(tuple(cameras), image_size)
+    ) as pool:
+        yield from pool.imap(_render_job, episodes, chunksize=1)
+
+
+# --- driver --------------------------------------------------------------------------------
+
+
+def resolve_tasks(tasks: Iterable[str]) -> list[str]:
+    """Task ids in order, without duplicates; ``"all"`` stands for every task.
+
+    Raises:
+        ValueError: an unknown task (from :func:`~sir_pyg.envs.tasks.get_task`), or none.
+    """
+    out: list[str] = []
+    for name in tasks:
+        for t in sorted(TASKS) if name == "all" else [get_task(name).name]:
+            if t not in out:
+                out.append(t)
+    if not out:
+        raise ValueError("no task given")
+    return out
+
+
+def _existing(out: Path) -> set[tuple[str, int]]:
+    """``(task, episode)`` pairs of the demos already in ``out``."""
+    if not out.exists():
+        return set()
+    done: set[tuple[str, int]] = set()
+    with DemoReader(out) as reader:
+        for key in reader.demo_keys:
+            meta = reader.episode_meta(key)
+            ep = meta.raw.get("episode")
+            if meta.task is not None and isinstance(ep, int):
+                done.add((meta.task, ep))
+    return done
+
+
+def _progress(total: int, desc: str, enabled: bool) -> Any:
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover - tqdm is optional
+        return _NoBar()
+    return tqdm(total=total, desc=desc, unit="demo", disable=not enabled, file=sys.stderr)
+
+
+class _NoBar:
+    def update(self, n: int = 1) -> None: ...
+    def set_postfix_str(self, s: str) -> None: ...
+    def close(self) -> None: ...
+
+
+def collect(
+    out: str | os.PathLike[str],
+    tasks: Sequence[str],
+    demos_per_task: int,
+    seed: int = 0,
+    workers: int = 1,
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
+    image_size: int = 128,
+    noise: float = 0.0,
+    max_steps: int = 200,
+    progress: bool = True,
+    max_attempts: int = 5,
+    compression: str | None = "lzf",
+    on_demo: Callable[[str, Episode], None] | None = None,
+) -> CollectionReport:
+    """Collect ``demos_per_task`` successful expert demos of each task into ``out``.
+
+    Args:
+        out: the HDF5 file (created, or continued: slots already in it are skipped).
+        tasks: task ids (``"all"`` for every task).
+        demos_per_task: demo slots per task (``episode`` 0 .. ``demos_per_task-1``).
+        seed: base seed (see :func:`episode_seed`). (default: ``0``)
+        workers: rendering processes; ``1`` renders in this process. (default: ``1``)
+        cameras: cameras rendered per step. (default: the two fixed agent views)
+        image_size: square image side. (default: ``128``)
+        noise: std of the expert's Gaussian action noise. (default: ``0.0``)
+        max_steps: control steps per attempt. (default: ``200``)
+        progress: tqdm bars on stderr for both phases. (default: ``True``)
+        max_attempts: attempts per slot before it is left empty. (default: ``5``)
+        compression: image compression of :class:`DemoWriter`. (default: ``"lzf"``)
+        on_demo: called with ``(demo key, episode)`` after each demo is written.
+
+    Returns:
+        The :class:`CollectionReport`.
+
+    Raises:
+        ValueError: unknown task or camera, or a non-positive count/size.
+        RuntimeError: no headless GL backend.
+    """
+    t0 = time.perf_counter()
+    names = resolve_tasks(tasks)
+    cams = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+    unknown = [cam for cam in cams if cam not in CAMERAS]
+    if unknown or not cams:
+        raise ValueError(f"unknown camera(s) {unknown or list(cams)}; choose from {list(CAMERAS)}")
+    for what, value in (
+        ("demos_per_task", demos_per_task),
+        ("workers", workers),
+        ("image_size", image_size),
+        ("max_steps", max_steps),
+        ("max_attempts", max_attempts),
+    ):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"{what} must be an integer >= 1, got {value!r}")
+    if seed < 0 or noise < 0:
+        raise ValueError(f"seed and noise must be >= 0, got seed={seed}, noise={noise}")
+    # Fix the GL backend before robosuite is first imported (spawned workers inherit it).
+    ensure_gl_backend()
+    path = Path(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    env_args = {"env_name": ENV_NAME, "cameras": list(cams), "image_size": image_size}
+    # Open (and clean) the file first: it checks env_args and drops half-written demos.
+    DemoWriter(path, env_args=env_args, compression=compression).close()
+    done = _existing(path)
+    report = CollectionReport(out=path, workers=workers)
+    todo: list[tuple[str, int]] = []
+    for task in names:
+        counts = report.tasks[task] = TaskCounts()
+        for i in range(demos_per_task):
+            if (task, i) in done:
+                counts.skipped += 1
+            else:
+                todo.append((task, i))
+
+    # Phase 1: physics only.
+    from sir_pyg.envs.make_env import make_env
+
+    episodes: list[Episode] = []
+    bar = _progress(len(todo), "expert rollouts", progress)
+    physics: dict[str, TabletopTask] = {}
+    try:
+        for task, i in todo:
+            if task not in physics:
+                physics[task] = make_env(task, seed=0, render=False, cameras=cams)
+            ep, failed = _run_slot(physics[task], task, i, seed, noise, max_steps, max_attempts)
+            report.tasks[task].failed += failed
+            if ep is None:
+                report.tasks[task].missing += 1
+            else:
+                episodes.append(ep)
+            bar.update(1)
+            bar.set_postfix_str(f"failed {report.failed}")
+    finally:
+        bar.close()
+        for env in physics.values():
+            env.close()
+    t1 = time.perf_counter()
+    report.physics_time_s = t1 - t0
+
+    # Phase 2: re-render in workers; this process alone writes, one flushed demo at a time.
+    bar = _progress(len(episodes), "rendering", progress)
+    try:
+        with DemoWriter(path, env_args=env_args, compression=compression) as writer:
+            for ep, steps in _rendered(episodes, cams, image_size, workers):
+                key = writer.append_demo(
+                    steps,
+                    ep.actions,
+                    ep.states,
+                    extra_meta={
+                        "episode": ep.episode,
+                        "attempt": ep.attempt,
+                        "seed": ep.seed,
+                        "base_seed": seed,
+                        "noise": noise,
+                        "collector": __name__,
+                    },
+                )
+                report.tasks[ep.task].written += 1
+                bar.update(1)
+                if on_demo is not None:
+                    on_demo(key, ep)
+    finally:
+        bar.close()
+    t2 = time.perf_counter()
+    report.render_time_s = t2 - t1
+    report.wall_time_s = t2 - t0
+    return report
+
+
+# --- CLI -----------------------------------------------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m sir_pyg.envs.collect",
+        description="Collect scripted-expert demos (physics-only rollouts, then parallel "
+        "re-rendering of the saved states) into a robomimic-layout HDF5 file. Resumable: "
+        "re-run the same command to continue a killed run.",
+    )
+    p.add_argument("--out", type=Path, required=True, help="HDF5 file (created or continued)")
+    p.add_argument(
+        "--tasks", nargs="+", default=["all"], help=f"task ids or 'all' ({', '.join(TASKS)})"
+    )
+    p.add_argument("--demos-per-task", type=int, default=CLI_DEFAULT_DEMOS_PER_TASK)
+    p.add_argument("--seed", type=int, default=0, help="base seed of the collection seeds")
+    p.add_argument(
+        "--workers", type=int, default=min(2, os.cpu_count() or 1), help="rendering processes"
+    )
+    p.add_argument("--cameras", nargs="+", default=list(DEFAULT_CAMERAS), choices=CAMERAS)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--noise", type=float, default=0.0, help="expert action-noise std")
+    p.add_argument("--max-steps", type=int, default=200, help="control steps per attempt")
+    p.add_argument("--max-attempts", type=int, default=5, help="attempts per demo slot")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``python -m sir_pyg.envs.collect``; prints the report table."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        tasks = resolve_tasks(args.tasks)
+    except ValueError as err:
+        parser.error(str(err))
+    try:
+        report = collect(
+            args.out,
+            tasks,
+            args.demos_per_task,
+            seed=args.seed,
+            workers=args.workers,
+            cameras=args.cameras,
+            image_size=args.image_size,
+            noise=args.noise,
+            max_steps=args.max_steps,
+            progress=not args.no_progress,
+            max_attempts=args.max_attempts,
+        )
+    except (ValueError, RuntimeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(report)
+    return 0 if report.missing == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,256 @@
+"""The demo collector: file layout, re-rendering, resuming, killed runs, workers, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from sir_pyg.envs import collect as collect_mod
+from sir_pyg.envs.collect import (
+    COLLECTION_SEED_OFFSET,
+    CollectionReport,
+    collect,
+    episode_seed,
+    main,
+    resolve_tasks,
+)
+
+TASKS2 = ["lift_red_cube", "lift_blue_cylinder"]
+CAMS = ("agentview_left", "agentview_right")
+SIZE = 48
+
+
+def test_episode_seeds_are_deterministic_and_disjoint_from_evaluation() -> None:
+    a = episode_seed("lift_red_cube", 0)
+    assert a == episode_seed("lift_red_cube", 0)
+    seeds = {episode_seed(t, i, k) for t in TASKS2 for i in range(20) for k in range(3)}
+    assert len(seeds) == 2 * 20 * 3
+    assert min(seeds) >= COLLECTION_SEED_OFFSET and max(seeds) < 2**31
+    assert episode_seed("lift_red_cube", 0, seed=1) != a
+    with pytest.raises(ValueError):
+        episode_seed("lift_red_cube", -1)
+
+
+def test_unknown_task_and_camera_are_clear_errors(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown task 'lift_purple_elephant'; choose from"):
+        collect(tmp_path / "x.hdf5", ["lift_purple_elephant"], 1, progress=False)
+    with pytest.raises(ValueError, match="unknown camera"):
+        collect(tmp_path / "x.hdf5", ["lift_red_cube"], 1, cameras=("nope",), progress=False)
+    with pytest.raises(ValueError, match="demos_per_task"):
+        collect(tmp_path / "x.hdf5", ["lift_red_cube"], 0, progress=False)
+    assert not (tmp_path / "x.hdf5").exists()
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(tmp_path / "x.hdf5"), "--tasks", "lift_purple_elephant"])
+    assert exc.value.code == 2
+    assert resolve_tasks(["all", "lift_red_cube"]) == sorted(resolve_tasks(["all"]))
+    assert resolve_tasks(["lift_red_cube", "lift_red_cube"]) == ["lift_red_cube"]
+
+
+@pytest.fixture(scope="module")
+def resumed(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, CollectionReport, Any]:
+    """2 tasks × 1 demo, then the same command with 2 demos per task (resumes)."""
+    pytest.importorskip("robosuite")
+    out = tmp_path_factory.mktemp("collect") / "demos.hdf5"
+    kw: dict[str, Any] = {"cameras": CAMS, "image_size": SIZE, "progress": False}
+    first = collect(out, TASKS2, 1, **kw)
+    second = collect(out, TASKS2, 2, **kw)
+    return out, first, second
+
+
+def test_resume_adds_only_the_missing_demos(resumed: tuple[Path, Any, Any]) -> None:
+    from sir_pyg.data.hdf5 import DemoReader
+
+    out, first, second = resumed
+    assert {t: (c.written, c.skipped) for t, c in first.tasks.items()} == {
+        t: (1, 0) for t in TASKS2
+    }
+    assert {t: (c.written, c.skipped) for t, c in second.tasks.items()} == {
+        t: (1, 1) for t in TASKS2
+    }
+    assert second.failed == second.missing == 0
+    assert "total" in str(second) and "demos/min" in str(second)
+    with DemoReader(out) as r:
+        pairs = sorted(
+            (r.episode_meta(k).task, r.episode_meta(k).raw["episode"]) for k in r.demo_keys
+        )
+    assert pairs == sorted((t, i) for t in TASKS2 for i in range(2))
+    third = collect(out, TASKS2, 2, cameras=CAMS, image_size=SIZE, progress=False)
+    assert third.written == 0 and third.skipped == 4
+
+
+def test_file_is_readable_and_step0_matches_a_direct_render(
+    resumed: tuple[Path, Any, Any],
+) -> None:
+    from sir_pyg.data.hdf5 import DemoReader
+    from sir_pyg.envs.make_env import make_env
+
+    out, _, _ = resumed
+    with DemoReader(out) as r:
+        keys = r.demo_keys
+        assert len(keys) == 4
+        for key in keys:
+            T = r.num_steps(key)
+            assert r.actions(key).shape == (T, 7) and r.states(key).shape[0] == T
+            obs = list(r.iter_observations(key))  # validates every step
+            assert len(obs) == T and set(obs[0].cameras) == set(CAMS)
+            assert obs[0].cameras[CAMS[0]].rgb.shape == (SIZE, SIZE, 3)
+        key = keys[0]
+        meta = r.episode_meta(key).raw
+        stored = r.observation(key, 0)
+        actions, states = r.actions(key), r.states(key)
+    assert meta["seed"] == episode_seed(meta["task"], meta["episode"], meta["attempt"])
+    env = make_env(meta["task"], seed=0, cameras=CAMS, image_size=SIZE, render=True)
+    try:
+        direct = env.reset(seed=meta["seed"])
+        assert direct is not None
+        np.testing.assert_allclose(env.get_state(), states[0])
+        assert dict(direct.id_to_name) == dict(stored.id_to_name)
+        for cam in CAMS:
+            a, b = direct.cameras[cam], stored.cameras[cam]
+            np.testing.assert_array_equal(a.segmentation, b.segmentation)
+            np.testing.assert_allclose(a.depth, b.depth, atol=1e-4)
+            assert np.abs(a.rgb.astype(int) - b.rgb.astype(int)).mean() < 1.0
+        # Replaying the stored actions from the reset reaches success.
+        for t, action in enumerate(actions):
+            np.testing.assert_allclose(env.get_state(), states[t], atol=1e-6)
+            env.step(action, observe=False)
+        assert env.is_success()
+    finally:
+        env.close()
+
+
+def test_killed_run_keeps_finished_demos_and_rerun_completes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("robosuite")
+    from sir_pyg.data.hdf5 import DemoReader, DemoWriter
+    from sir_pyg.envs import experts
+
+    out = tmp_path / "killed.hdf5"
+    kw: dict[str, Any] = {"cameras": CAMS[:1], "image_size": SIZE, "progress": False}
+    # The expert's first attempt "fails": counted, and the slot retried with the next seed.
+    real = experts.run_expert_episode
+    calls = {"n": 0}
+
+    def flaky(*args: Any, **kw: Any) -> bool:
+        calls["n"] += 1
+        return False if calls["n"] == 1 else real(*args, **kw)
+
+    monkeypatch.setattr(experts, "run_expert_episode", flaky)
+    real_append = DemoWriter.append_demo
+
+    def dying(self: DemoWriter, *args: Any, **kw: Any) -> str:
+        if len(self) >= 1:
+            raise KeyboardInterrupt("killed")
+        return real_append(self, *args, **kw)
+
+    monkeypatch.setattr(DemoWriter, "append_demo", dying)
+    with pytest.raises(KeyboardInterrupt):
+        collect(out, ["lift_red_cube"], 2, **kw)
+    with DemoReader(out) as r:
+        assert len(r.demo_keys) == 1
+        meta = r.episode_meta(r.demo_keys[0]).raw
+        assert (meta["episode"], meta["attempt"]) == (0, 1)
+        list(r.iter_observations(r.demo_keys[0]))
+    monkeypatch.setattr(DemoWriter, "append_demo", real_append)
+    report = collect(out, ["lift_red_cube"], 2, **kw)
+    counts = report.tasks["lift_red_cube"]
+    assert (counts.written, counts.skipped, counts.failed) == (1, 1, 0)
+    with DemoReader(out) as r:
+        assert len(r.demo_keys) == 2
+        assert sorted(r.episode_meta(k).raw["episode"] for k in r.demo_keys) == [0, 1]
+
+
+def test_always_failing_expert_is_counted_not_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("robosuite")
+    from sir_pyg.data.hdf5 import DemoReader
+    from sir_pyg.envs import experts
+
+    monkeypatch.setattr(experts, "run_expert_episode", lambda *a, **k: False)
+    out = tmp_path / "none.hdf5"
+    report = collect(out, ["lift_red_cube"], 2, max_attempts=2, progress=False)
+    c = report.tasks["lift_red_cube"]
+    assert (c.written, c.failed, c.missing) == (0, 4, 2)
+    with DemoReader(out) as r:
+        assert r.demo_keys == ()
+
+
+def test_two_workers_write_the_same_demos(tmp_path: Path, resumed: tuple[Path, Any, Any]) -> None:
+    from sir_pyg.data.hdf5 import DemoReader
+
+    ref, _, _ = resumed
+    out = tmp_path / "w2.hdf5"
+    report = collect(
+        out, ["lift_red_cube"], 2, workers=2, cameras=CAMS, image_size=SIZE, progress=False
+    )
+    assert report.written == 2 and report.workers == 2
+
+    def by_slot(path: Path) -> dict[tuple[Any, Any], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        with DemoReader(path) as r:
+            out = {}
+            for k in r.demo_keys:
+                m = r.episode_meta(k)
+                rgb = r.observation(k, -1).cameras[CAMS[1]].rgb
+                out[(m.task, m.raw["episode"])] = (r.actions(k), r.states(k), rgb)
+            return out
+
+    got, want = by_slot(out), by_slot(ref)
+    for slot, (a, s, rgb) in got.items():
+        np.testing.assert_array_equal(a, want[slot][0])
+        np.testing.assert_array_equal(s, want[slot][1])
+        np.testing.assert_array_equal(rgb, want[slot][2])
+
+
+def test_cli_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pytest.importorskip("robosuite")
+    out = tmp_path / "cli.hdf5"
+    argv = ["--out", str(out), "--tasks", "lift_red_cube", "--demos-per-task", "1"]
+    argv += ["--workers", "1", "--image-size", "32", "--cameras", "agentview_left"]
+    assert main([*argv, "--no-progress"]) == 0
+    assert "lift_red_cube" in capsys.readouterr().out
+    assert collect_mod.ENV_NAME  # env_args of the file name the environment
+
+
+@pytest.mark.slow
+def test_sigkilled_cli_loses_no_finished_demo(tmp_path: Path) -> None:
+    """A real ``kill -9`` of the CLI after its first demo; the re-run completes the set."""
+    pytest.importorskip("robosuite")
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from sir_pyg.data.hdf5 import DemoReader
+
+    out = tmp_path / "sigkill.hdf5"
+    argv = [sys.executable, "-m", "sir_pyg.envs.collect", "--out", str(out)]
+    argv += ["--tasks", "lift_red_cube", "--demos-per-task", "3", "--workers", "1"]
+    argv += ["--image-size", str(SIZE), "--cameras", "agentview_left"]
+    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    assert proc.stderr is not None
+    seen, deadline = b"", time.monotonic() + 240
+    while b"rendering:  33%" not in seen and time.monotonic() < deadline:
+        chunk = os.read(proc.stderr.fileno(), 4096)
+        if not chunk:
+            break
+        seen += chunk
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert b"rendering:  33%" in seen, seen.decode(errors="replace")[-2000:]
+    with DemoReader(out) as r:
+        n = len(r.demo_keys)
+        assert 1 <= n < 3
+        for k in r.demo_keys:
+            list(r.iter_observations(k))
+    report = collect(
+        out, ["lift_red_cube"], 3, cameras=("agentview_left",), image_size=SIZE, progress=False
+    )
+    assert (report.written, report.skipped) == (3 - n, n)
+    with DemoReader(out) as r:
+        assert sorted(r.episode_meta(k).raw["episode"] for k in r.demo_keys) == [0, 1, 2]
