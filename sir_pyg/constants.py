@@ -16,6 +16,11 @@ K = "k"  # [1] long, task-specific k (number of relevant nodes)
 POS = "pos"  # [N, 3] float32, 3D centroids (point-cloud modality)
 ACTION = "action"  # [1, T, Da] float32 action chunk
 GOAL = "goal"  # [1, G] float32 language-goal embedding
+ACTION_MASK = "action_mask"  # [1, T] bool, False on steps padded past the episode's end
+PROPRIO = "proprio"  # [1, P] float32 proprioception (eef position, quaternion, fingers)
+STEP = "step"  # [1] long, the control step of the sample
+IMAGE = "image"  # [1, V, 3, H, W] uint8 camera images (image baselines)
+POINTS = "points"  # [1, P, 6] float32 world xyz + rgb (point-cloud baselines)
 BATCH = "batch"  # [N] long, PyG batch vector
 
 # --- sparsification variants (paper: table "sparse ablations") --------------------------
@@ -59,3 +64,53 @@ OBS_SEGMENTATION_SUFFIX = "_segmentation_instance"
 OBS_INTRINSICS_SUFFIX = "_intrinsics"
 OBS_EXTRINSICS_SUFFIX = "_extrinsics"
 OBS_PROPRIO = "robot0_proprio"
+
+# --- rollout episode records (JSONL, one episode a line; read by sir_pyg/explain) -------
+REC_EPISODE_ID = "episode_id"
+REC_MODEL = "model"
+REC_TRAIN_SEED = "train_seed"  # int or null
+REC_TASK = "task"
+REC_FAMILY = "family"
+REC_INSTRUCTION = "instruction"
+REC_SEED = "seed"  # evaluation seed
+REC_DISTRACTORS = "distractors"  # number of distractor objects
+REC_DISTRACTOR_NAMES = "distractor_names"  # instance names of the distractors
+REC_RELEVANT = "relevant"  # sorted instruction-relevant instance names
+REC_SUCCESS = "success"
+REC_STEPS = "steps"
+REC_WALL_TIME = "wall_time_s"
+REC_FAILURE = "failure"  # null or reason string
+REC_PLANS = "plans"  # list of replanning steps
+REC_PLAN_STEP = "step"
+REC_PLAN_VIEWS = "views"  # view name -> view sub-graph
+REC_PLAN_FRAME = "frame"  # optional PNG path, relative to the JSONL file's directory
+REC_VIEW_NAMES = "names"
+REC_VIEW_KEPT = "kept"
+REC_VIEW_SCORE = "score"
+REC_VIEW_WEIGHT = "weight"
+ROBOT_NODES = ("robot", "gripper")  # embodiment nodes, not instructed objects
+
+# --- rollout records (sir_pyg/eval/runner.py; one JSON object per line of results.jsonl) --
+ROLLOUT_EPISODE_ID = "episode_id"  # "<model>|<train_seed>|<task>|<seed>|<distractors>"
+ROLLOUT_MODEL = "model"  # model name (free text)
+ROLLOUT_TRAIN_SEED = "train_seed"  # training seed of the model, or null
+ROLLOUT_TASK = "task"  # task id
+ROLLOUT_FAMILY = "family"  # task family
+ROLLOUT_INSTRUCTION = "instruction"
+ROLLOUT_SEED = "seed"  # evaluation seed (< 1_000_000, disjoint from collection seeds)
+ROLLOUT_DISTRACTORS = "distractors"  # number of distractor objects
+ROLLOUT_DISTRACTOR_NAMES = "distractor_names"  # their instance names
+ROLLOUT_RELEVANT = "relevant"  # sorted instruction-relevant instance names
+ROLLOUT_SUCCESS = "success"  # bool
+ROLLOUT_STEPS = "steps"  # control steps executed
+ROLLOUT_WALL_TIME = "wall_time_s"
+ROLLOUT_FAILURE = "failure"  # null or a reason (prefixes below)
+ROLLOUT_PLANS = "plans"  # list of PlanRecord.to_json() dicts (+ optional "frame")
+PLAN_STEP = "step"  # control step of a replanning
+PLAN_VIEWS = "views"  # view -> {names, kept, score, weight}
+PLAN_FRAME = "frame"  # PNG of the first camera, relative to the JSONL's folder
+FAILURE_NAN_ACTION = "nan_action"
+FAILURE_MUJOCO = "mujoco_instability"  # "mujoco_instability: <message>"
+FAILURE_WORKER_CRASH = "worker_crash"  # "worker_crash: <message>"
+FAILURE_EXCEPTION = "exception"  # "exception: <type>: <message>"
+METRIC_ROLLOUT_SUCCESS = "rollout/success"  # + "/<task>" per task
