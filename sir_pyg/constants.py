@@ -90,26 +90,8 @@ REC_VIEW_SCORE = "score"
 REC_VIEW_WEIGHT = "weight"
 ROBOT_NODES = ("robot", "gripper")  # embodiment nodes, not instructed objects
 
-# --- rollout records (sir_pyg/eval/runner.py; one JSON object per line of results.jsonl) --
-ROLLOUT_EPISODE_ID = "episode_id"  # "<model>|<train_seed>|<task>|<seed>|<distractors>"
-ROLLOUT_MODEL = "model"  # model name (free text)
-ROLLOUT_TRAIN_SEED = "train_seed"  # training seed of the model, or null
-ROLLOUT_TASK = "task"  # task id
-ROLLOUT_FAMILY = "family"  # task family
-ROLLOUT_INSTRUCTION = "instruction"
-ROLLOUT_SEED = "seed"  # evaluation seed (< 1_000_000, disjoint from collection seeds)
-ROLLOUT_DISTRACTORS = "distractors"  # number of distractor objects
-ROLLOUT_DISTRACTOR_NAMES = "distractor_names"  # their instance names
-ROLLOUT_RELEVANT = "relevant"  # sorted instruction-relevant instance names
-ROLLOUT_SUCCESS = "success"  # bool
-ROLLOUT_STEPS = "steps"  # control steps executed
-ROLLOUT_WALL_TIME = "wall_time_s"
-ROLLOUT_FAILURE = "failure"  # null or a reason (prefixes below)
-ROLLOUT_PLANS = "plans"  # list of PlanRecord.to_json() dicts (+ optional "frame")
-PLAN_STEP = "step"  # control step of a replanning
-PLAN_VIEWS = "views"  # view -> {names, kept, score, weight}
-PLAN_FRAME = "frame"  # PNG of the first camera, relative to the JSONL's folder
-FAILURE_NAN_ACTION = "nan_action"
+# --- rollout runner (sir_pyg/eval/runner.py; record keys are the REC_* above) ----------
+FAILURE_NAN_ACTION = "nan_action"  # a plan's chunk held NaN/inf
 FAILURE_MUJOCO = "mujoco_instability"  # "mujoco_instability: <message>"
 FAILURE_WORKER_CRASH = "worker_crash"  # "worker_crash: <message>"
 FAILURE_EXCEPTION = "exception"  # "exception: <type>: <message>"
