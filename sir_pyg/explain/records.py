@@ -1,0 +1,423 @@
+"""Episode records: the JSONL lines the rollout runner writes, parsed and validated.
+
+One JSON object per line describes one evaluation episode (keys in
+:mod:`sir_pyg.constants`, ``REC_*``)::
+
+    {"episode_id": "lift_red_cube/0007", "model": "sir", "train_seed": 0,
+     "task": "lift_red_cube", "family": "lift", "instruction": "lift the red cube",
+     "seed": 1007, "distractors": 3, "distractor_names": ["mug", "ball", "can"],
+     "relevant": ["gripper", "red_cube", "robot"], "success": true, "steps": 120,
+     "wall_time_s": 14.2, "failure": null,
+     "plans": [{"step": 0, "frame": "frames/0007_000.png",
+                "views": {"agentview_left": {"names": [...], "kept": [...],
+                                             "score": [...], "weight": [...]}}}, ...]}
+
+``views`` is empty for policies without scene graphs (image baselines). Node names must be
+unique within one view graph (a node is identified by its instance name). ``frame`` is a
+path relative to the JSONL file's directory.
+
+:func:`load_records` raises :class:`RecordError` naming the file, the line and the key of
+the first bad value. A last line without a trailing newline that is not valid JSON is an
+interrupted write (a killed runner): it is skipped with a warning instead.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from os import PathLike
+from pathlib import Path
+from typing import Any, TypeAlias
+
+from sir_pyg import constants as c
+
+__all__ = [
+    "EpisodeRecord",
+    "PlanStep",
+    "RecordError",
+    "RecordsOrPaths",
+    "ViewGraph",
+    "as_records",
+    "iter_scene_graphs",
+    "load_records",
+    "parse_record",
+]
+
+
+class RecordError(ValueError):
+    """A bad episode record; the message names the file, the line and the key."""
+
+
+@dataclass(frozen=True)
+class ViewGraph:
+    """One view's scene graph at one replanning step, with its kept sub-graph.
+
+    Attributes:
+        names: instance names of all nodes (unique).
+        kept: per node, whether it is in the sub-graph.
+        score: per node, the node score NS.
+        weight: per node, the node weight NW.
+    """
+
+    names: tuple[str, ...]
+    kept: tuple[bool, ...]
+    score: tuple[float, ...]
+    weight: tuple[float, ...]
+
+    @property
+    def kept_names(self) -> tuple[str, ...]:
+        """Names of the sub-graph's nodes, in node order."""
+        return tuple(n for n, k in zip(self.names, self.kept) if k)
+
+    @property
+    def kept_fraction(self) -> float:
+        """Fraction of the scene graph's nodes kept in the sub-graph (0 for an empty graph)."""
+        return sum(self.kept) / len(self.names) if self.names else 0.0
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """One replanning step.
+
+    Attributes:
+        step: control step at which the policy planned.
+        views: view name → :class:`ViewGraph` (empty for policies without graphs).
+        frame: the ``frame`` value as recorded (relative path) or ``None``.
+        frame_path: ``frame`` resolved against the JSONL file's directory, or ``None``.
+    """
+
+    step: int
+    views: Mapping[str, ViewGraph]
+    frame: str | None = None
+    frame_path: Path | None = None
+
+
+@dataclass(frozen=True)
+class EpisodeRecord:
+    """One evaluation episode (see the module docstring for the JSON layout).
+
+    Attributes:
+        source: ``"file:line"`` the record was read from (``"<memory>"`` otherwise).
+    """
+
+    episode_id: str
+    model: str
+    train_seed: int | None
+    task: str
+    family: str
+    instruction: str
+    seed: int
+    distractors: int
+    distractor_names: tuple[str, ...]
+    relevant: tuple[str, ...]
+    success: bool
+    steps: int
+    wall_time_s: float
+    failure: str | None
+    plans: tuple[PlanStep, ...]
+    source: str = field(default="<memory>", compare=False)
+
+    @property
+    def has_graphs(self) -> bool:
+        """Whether any plan step recorded a scene graph (False for image baselines)."""
+        return any(p.views for p in self.plans)
+
+    @property
+    def instructed(self) -> frozenset[str]:
+        """Relevant names minus the embodiment nodes (``robot``, ``gripper``)."""
+        return frozenset(self.relevant) - frozenset(c.ROBOT_NODES)
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """The record as its JSON object (``parse_record(r.to_json_dict()) == r``)."""
+        plans = []
+        for p in self.plans:
+            plan: dict[str, Any] = {
+                c.REC_PLAN_STEP: p.step,
+                c.REC_PLAN_VIEWS: {
+                    v: {
+                        c.REC_VIEW_NAMES: list(g.names),
+                        c.REC_VIEW_KEPT: list(g.kept),
+                        c.REC_VIEW_SCORE: list(g.score),
+                        c.REC_VIEW_WEIGHT: list(g.weight),
+                    }
+                    for v, g in p.views.items()
+                },
+            }
+            if p.frame is not None:
+                plan[c.REC_PLAN_FRAME] = p.frame
+            plans.append(plan)
+        return {
+            c.REC_EPISODE_ID: self.episode_id,
+            c.REC_MODEL: self.model,
+            c.REC_TRAIN_SEED: self.train_seed,
+            c.REC_TASK: self.task,
+            c.REC_FAMILY: self.family,
+            c.REC_INSTRUCTION: self.instruction,
+            c.REC_SEED: self.seed,
+            c.REC_DISTRACTORS: self.distractors,
+            c.REC_DISTRACTOR_NAMES: list(self.distractor_names),
+            c.REC_RELEVANT: list(self.relevant),
+            c.REC_SUCCESS: self.success,
+            c.REC_STEPS: self.steps,
+            c.REC_WALL_TIME: self.wall_time_s,
+            c.REC_FAILURE: self.failure,
+            c.REC_PLANS: plans,
+        }
+
+
+#: Records, or JSONL paths to load them from, or a mix of both.
+RecordsOrPaths: TypeAlias = "Iterable[EpisodeRecord | str | PathLike[str]] | str | PathLike[str]"
+
+
+def _err(where: str, key: str, msg: str) -> RecordError:
+    return RecordError(f"{where}: key {key!r}: {msg}")
+
+
+def _get(obj: Mapping[str, Any], key: str, where: str, prefix: str = "") -> Any:
+    if key not in obj:
+        raise _err(where, prefix + key, "missing")
+    return obj[key]
+
+
+def _type_name(value: Any) -> str:
+    return "null" if value is None else type(value).__name__
+
+
+def _int(value: Any, key: str, where: str, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _err(where, key, f"expected an integer, got {_type_name(value)} {value!r}")
+    if minimum is not None and value < minimum:
+        raise _err(where, key, f"expected an integer >= {minimum}, got {value}")
+    return value
+
+
+def _str(value: Any, key: str, where: str) -> str:
+    if not isinstance(value, str):
+        raise _err(where, key, f"expected a string, got {_type_name(value)} {value!r}")
+    return value
+
+
+def _float(value: Any, key: str, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _err(where, key, f"expected a number, got {_type_name(value)} {value!r}")
+    if not math.isfinite(value):
+        raise _err(where, key, f"expected a finite number, got {value!r}")
+    return float(value)
+
+
+def _list(value: Any, key: str, where: str) -> list[Any]:
+    if not isinstance(value, list):
+        raise _err(where, key, f"expected a list, got {_type_name(value)}")
+    return value
+
+
+def _str_list(value: Any, key: str, where: str) -> tuple[str, ...]:
+    items = _list(value, key, where)
+    return tuple(_str(v, f"{key}[{i}]", where) for i, v in enumerate(items))
+
+
+def _parse_view(obj: Any, key: str, where: str) -> ViewGraph:
+    if not isinstance(obj, dict):
+        raise _err(where, key, f"expected an object, got {_type_name(obj)}")
+    names = _str_list(_get(obj, c.REC_VIEW_NAMES, where, key + "."), f"{key}.names", where)
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            raise _err(where, f"{key}.names", f"duplicate node name {name!r}")
+        seen.add(name)
+    n = len(names)
+    cols: dict[str, list[Any]] = {}
+    for col in (c.REC_VIEW_KEPT, c.REC_VIEW_SCORE, c.REC_VIEW_WEIGHT):
+        k = f"{key}.{col}"
+        values = _list(_get(obj, col, where, key + "."), k, where)
+        if len(values) != n:
+            raise _err(where, k, f"expected {n} values (one per name), got {len(values)}")
+        cols[col] = values
+    kept = []
+    for i, v in enumerate(cols[c.REC_VIEW_KEPT]):
+        if not isinstance(v, bool):
+            raise _err(where, f"{key}.kept[{i}]", f"expected a bool, got {_type_name(v)} {v!r}")
+        kept.append(v)
+    score = tuple(
+        _float(v, f"{key}.score[{i}]", where) for i, v in enumerate(cols[c.REC_VIEW_SCORE])
+    )
+    weight = tuple(
+        _float(v, f"{key}.weight[{i}]", where) for i, v in enumerate(cols[c.REC_VIEW_WEIGHT])
+    )
+    return ViewGraph(names=names, kept=tuple(kept), score=score, weight=weight)
+
+
+def _parse_plan(obj: Any, key: str, where: str, base_dir: Path | None) -> PlanStep:
+    if not isinstance(obj, dict):
+        raise _err(where, key, f"expected an object, got {_type_name(obj)}")
+    step = _int(_get(obj, c.REC_PLAN_STEP, where, key + "."), f"{key}.step", where, minimum=0)
+    views_obj = _get(obj, c.REC_PLAN_VIEWS, where, key + ".")
+    if not isinstance(views_obj, dict):
+        raise _err(where, f"{key}.views", f"expected an object, got {_type_name(views_obj)}")
+    views = {
+        str(v): _parse_view(g, f"{key}.views.{v}", where) for v, g in sorted(views_obj.items())
+    }
+    frame = obj.get(c.REC_PLAN_FRAME)
+    frame_path = None
+    if frame is not None:
+        frame = _str(frame, f"{key}.frame", where)
+        frame_path = (base_dir / frame) if base_dir is not None else Path(frame)
+    return PlanStep(step=step, views=views, frame=frame, frame_path=frame_path)
+
+
+def parse_record(
+    obj: Any, where: str = "<memory>", base_dir: str | PathLike[str] | None = None
+) -> EpisodeRecord:
+    """Validate one decoded JSON object and build an :class:`EpisodeRecord`.
+
+    Args:
+        obj: the decoded JSON object.
+        where: location used in error messages, e.g. ``"results.jsonl:12"``
+            (default: ``"<memory>"``).
+        base_dir: directory that relative ``frame`` paths are resolved against
+            (default: ``None``, paths kept as given).
+
+    Raises:
+        RecordError: naming ``where`` and the offending key.
+    """
+    if not isinstance(obj, dict):
+        raise RecordError(f"{where}: expected a JSON object, got {_type_name(obj)}")
+    base = Path(base_dir) if base_dir is not None else None
+
+    def get(key: str) -> Any:
+        return _get(obj, key, where)
+
+    train_seed = get(c.REC_TRAIN_SEED)
+    if train_seed is not None:
+        train_seed = _int(train_seed, c.REC_TRAIN_SEED, where)
+    success = get(c.REC_SUCCESS)
+    if not isinstance(success, bool):
+        raise _err(where, c.REC_SUCCESS, f"expected a bool, got {_type_name(success)} {success!r}")
+    failure = get(c.REC_FAILURE)
+    if failure is not None:
+        failure = _str(failure, c.REC_FAILURE, where)
+    wall = _float(get(c.REC_WALL_TIME), c.REC_WALL_TIME, where)
+    if wall < 0:
+        raise _err(where, c.REC_WALL_TIME, f"expected a number >= 0, got {wall}")
+    plans = _list(get(c.REC_PLANS), c.REC_PLANS, where)
+    return EpisodeRecord(
+        episode_id=_str(get(c.REC_EPISODE_ID), c.REC_EPISODE_ID, where),
+        model=_str(get(c.REC_MODEL), c.REC_MODEL, where),
+        train_seed=train_seed,
+        task=_str(get(c.REC_TASK), c.REC_TASK, where),
+        family=_str(get(c.REC_FAMILY), c.REC_FAMILY, where),
+        instruction=_str(get(c.REC_INSTRUCTION), c.REC_INSTRUCTION, where),
+        seed=_int(get(c.REC_SEED), c.REC_SEED, where),
+        distractors=_int(get(c.REC_DISTRACTORS), c.REC_DISTRACTORS, where, minimum=0),
+        distractor_names=_str_list(get(c.REC_DISTRACTOR_NAMES), c.REC_DISTRACTOR_NAMES, where),
+        relevant=_str_list(get(c.REC_RELEVANT), c.REC_RELEVANT, where),
+        success=success,
+        steps=_int(get(c.REC_STEPS), c.REC_STEPS, where, minimum=0),
+        wall_time_s=wall,
+        failure=failure,
+        plans=tuple(
+            _parse_plan(p, f"{c.REC_PLANS}[{i}]", where, base) for i, p in enumerate(plans)
+        ),
+        source=where,
+    )
+
+
+def _read_jsonl(path: Path) -> Iterator[EpisodeRecord]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise RecordError(f"{path}: cannot read episode records: {exc}") from exc
+    lines = text.split("\n")
+    last = len(lines) - 1  # index of the text after the final newline ('' if it ends in one)
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        where = f"{path}:{i + 1}"
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError as exc:
+            if i == last:
+                warnings.warn(
+                    f"{where}: skipping an unterminated last line that is not valid JSON "
+                    f"(an interrupted write): {exc.msg}",
+                    stacklevel=3,
+                )
+                return
+            raise RecordError(f"{where}: invalid JSON: {exc.msg} (column {exc.colno})") from exc
+        yield parse_record(obj, where=where, base_dir=path.parent)
+
+
+def load_records(paths: str | PathLike[str] | Sequence[str | PathLike[str]]) -> list[EpisodeRecord]:
+    """Read and validate episode records from one or more JSONL files.
+
+    Args:
+        paths: one path or a sequence of paths.
+
+    Returns:
+        The records in file and line order.
+
+    Raises:
+        RecordError: on unreadable files, invalid JSON, missing or ill-typed keys, and on
+            an episode (model, training seed, episode id) that occurs twice; the message
+            names the file, the line and the key.
+    """
+    if isinstance(paths, (str, PathLike)):
+        paths = [paths]
+    records: list[EpisodeRecord] = []
+    seen: dict[tuple[str, int | None, str], str] = {}
+    for p in paths:
+        for rec in _read_jsonl(Path(p)):
+            key = (rec.model, rec.train_seed, rec.episode_id)
+            if key in seen:
+                raise _err(
+                    rec.source,
+                    c.REC_EPISODE_ID,
+                    f"episode {rec.episode_id!r} of model {rec.model!r} (train seed "
+                    f"{rec.train_seed}) already read at {seen[key]}",
+                )
+            seen[key] = rec.source
+            records.append(rec)
+    return records
+
+
+def as_records(records_or_paths: RecordsOrPaths) -> list[EpisodeRecord]:
+    """Accept records, JSONL paths, or a mix of both; return the records.
+
+    Args:
+        records_or_paths: an :class:`EpisodeRecord` iterable, one path, or a list of paths
+            and records.
+    """
+    if isinstance(records_or_paths, (str, PathLike)):
+        return load_records(records_or_paths)
+    out: list[EpisodeRecord] = []
+    for item in records_or_paths:
+        if isinstance(item, EpisodeRecord):
+            out.append(item)
+        elif isinstance(item, (str, PathLike)):
+            out.extend(load_records(item))
+        else:
+            raise TypeError(
+                f"expected EpisodeRecord or a JSONL path, got {type(item).__name__} {item!r}"
+            )
+    return out
+
+
+def iter_scene_graphs(
+    record: EpisodeRecord, view: str | None = None
+) -> Iterator[tuple[int, str, ViewGraph]]:
+    """Yield every scene graph of an episode as ``(plan step, view name, graph)``.
+
+    Each view graph at each plan step is one scene graph: a Split-View policy with two
+    views yields two scene graphs per plan step, a Fusion Graph policy one.
+
+    Args:
+        record: the episode.
+        view: only this view (default: ``None``, all views).
+    """
+    for plan in record.plans:
+        for name, graph in plan.views.items():
+            if view is None or name == view:
+                yield plan.step, name, graph
