@@ -1,0 +1,145 @@
+"""Tests for :class:`sir_pyg.policies.image_observation_encoder.ImageObservationEncoder`."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch_geometric.data import Batch, Data
+from torchvision.models import ResNet18_Weights
+
+from sir_pyg import constants as c
+from sir_pyg.policies.base import ObservationEncoder, ObservationEncoding
+from sir_pyg.policies.image_observation_encoder import ImageObservationEncoder
+
+B, V, H, W, G = 2, 3, 16, 16, 6
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # Small convolutions run faster on one thread than on two contended ones.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def images(seed: int = 0, b: int = B, v: int = V) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (b, v, 3, H, W), generator=g, dtype=torch.uint8)
+
+
+def goals(seed: int = 0) -> torch.Tensor:
+    return torch.randn(B, G, generator=torch.Generator().manual_seed(100 + seed))
+
+
+def make(**kw) -> ImageObservationEncoder:
+    torch.manual_seed(0)
+    return ImageObservationEncoder(**{"out_channels": 16, "num_views": V, **kw})
+
+
+def randomise_film(enc: ImageObservationEncoder) -> None:
+    # FiLM starts at the identity (zero weights); give it weights so the goal matters.
+    assert enc.films is not None
+    torch.manual_seed(1)
+    for lin in enc.films:
+        torch.nn.init.normal_(lin.weight, std=0.3)
+
+
+def test_shapes_interface_and_batch_forms():
+    enc = make().eval()
+    assert isinstance(enc, ObservationEncoder)
+    assert (enc.out_channels, enc.num_tokens) == (16, V)
+    img = images()
+    batch = Batch.from_data_list([Data(image=img[i : i + 1]) for i in range(B)])
+    out = enc(batch, goals())
+    assert isinstance(out, ObservationEncoding)
+    assert out.tokens.shape == (B, V, 16)
+    assert out.aux_loss.dim() == 0 and out.aux_loss.item() == 0.0
+    assert out.node_masks == {} and out.graphs == {}
+    with torch.no_grad():
+        assert torch.allclose(enc({c.IMAGE: img}, goals()).tokens, out.tokens)
+    assert not torch.equal(out.tokens[:, 0], out.tokens[:, 1])  # views differ
+
+
+def test_uint8_images_are_imagenet_normalised():
+    enc = make().eval()
+    white = torch.full((1, V, 3, 4, 4), 255, dtype=torch.uint8)
+    x = enc.normalize(white.flatten(0, 1))
+    want = (1.0 - torch.tensor([0.485, 0.456, 0.406])) / torch.tensor([0.229, 0.224, 0.225])
+    assert torch.allclose(x[0, :, 0, 0], want)
+
+
+def test_permuting_views_permutes_tokens():
+    enc = make().eval()
+    img = images()
+    perm = torch.tensor([2, 0, 1])
+    with torch.no_grad():
+        a = enc({c.IMAGE: img}, goals()).tokens
+        b = enc({c.IMAGE: img[:, perm]}, goals()).tokens
+    assert torch.allclose(b, a[:, perm], atol=1e-5)
+
+
+def test_film_depends_on_goal_and_plain_does_not():
+    img = {c.IMAGE: images()}
+    plain = make().eval()
+    with torch.no_grad():
+        assert torch.equal(plain(img, goals(0)).tokens, plain(img, goals(1)).tokens)
+        # a goal of any width is ignored without FiLM
+        assert torch.equal(plain(img, torch.zeros(B, 3)).tokens, plain(img, goals(0)).tokens)
+
+    film = make(film=True, goal_channels=G).eval()
+    with torch.no_grad():
+        # zero-initialised FiLM is the identity: equal to the same ResNet without FiLM
+        same = make().eval()
+        assert torch.allclose(film(img, goals(0)).tokens, same(img, goals(0)).tokens)
+        randomise_film(film)
+        a, b = film(img, goals(0)).tokens, film(img, goals(1)).tokens
+    assert not torch.allclose(a, b, atol=1e-4)
+    # each sample is conditioned on its own goal: changing sample 1's goal leaves sample 0
+    g2 = goals(0).clone()
+    g2[1] = goals(1)[1]
+    with torch.no_grad():
+        c2 = film(img, g2).tokens
+    assert torch.allclose(c2[0], a[0], atol=1e-5) and not torch.allclose(c2[1], a[1], atol=1e-4)
+
+
+def test_gradient_reaches_the_resnet_and_film():
+    enc = make(film=True, goal_channels=G).train()
+    enc({c.IMAGE: images()}, goals()).tokens.square().sum().backward()
+    assert all(p.requires_grad for p in enc.parameters())  # fine-tuned, nothing frozen
+    for name in ("stem.0.weight", "stages.0.0.conv1.weight", "stages.3.1.conv2.weight"):
+        grad = dict(enc.named_parameters())[name].grad
+        assert grad is not None and grad.abs().sum() > 0, name
+    assert enc.films is not None and enc.films[0].weight.grad.abs().sum() > 0
+
+
+def test_weights_argument():
+    assert ImageObservationEncoder(weights=None).weights is None
+    assert repr(make(film=True, goal_channels=G)) == (
+        "ImageObservationEncoder(out_channels=16, num_views=3, film=True, goal_channels=6, "
+        "weights=None)"
+    )
+    # names resolve to torchvision enums (nothing is downloaded until the model is built)
+    from sir_pyg.policies.image_observation_encoder import _resolve_weights
+
+    assert _resolve_weights("IMAGENET1K_V1") is ResNet18_Weights.IMAGENET1K_V1
+    assert _resolve_weights("ResNet18_Weights.DEFAULT") is ResNet18_Weights.DEFAULT
+    with pytest.raises(ValueError, match="`weights` must be a ResNet18_Weights name"):
+        ImageObservationEncoder(weights="imagenet")
+
+
+def test_bad_input():
+    enc = make()
+    with pytest.raises(KeyError, match="needs the batch field `image`; the batch has"):
+        enc(Batch.from_data_list([Data(points=torch.zeros(1, 4, 6))]), goals())
+    with pytest.raises(ValueError, match=r"`image` must have shape \[\*, 3, 3, \*, \*\]"):
+        enc({c.IMAGE: images(v=2)}, goals())
+    with pytest.raises(ValueError, match=r"must be uint8, got torch\.float32"):
+        enc({c.IMAGE: images().float()}, goals())
+    film = make(film=True, goal_channels=G)
+    with pytest.raises(ValueError, match=r"`goal` must have shape \[2, 6\]"):
+        film({c.IMAGE: images()}, torch.zeros(B, G + 1))
+    with pytest.raises(ValueError, match="`film=True` needs `goal_channels`"):
+        ImageObservationEncoder(film=True)
+    with pytest.raises(ValueError, match="`num_views` must be a positive int"):
+        ImageObservationEncoder(num_views=0)
