@@ -215,7 +215,10 @@ def make_env(
     Args:
         task: task id (see :data:`sir_pyg.envs.tasks.TASKS`), e.g. ``"lift_red_cube"``.
         seed: seed of placements and robot initialisation noise.
-        distractors: extra objects (0–9) of shapes/colours the scene never uses.
+        distractors: extra objects (0–9; the first ``distractors`` of
+            :data:`~sir_pyg.envs.scene.DISTRACTOR_OBJECTS`, shapes/colours the scene never
+            uses), placed without overlaps and clear of the instructed objects and marks
+            (:meth:`~sir_pyg.envs.tabletop.TabletopEnv.place_distractors`).
         cameras: cameras per observation, from :data:`CAMERAS`.
         image_size: ``S`` or ``(H, W)``.
         render: create an offscreen renderer (``False``: physics only, much faster).
@@ -223,7 +226,9 @@ def make_env(
         floor_as_node: give floor and walls the instance name ``"floor"``.
 
     Raises:
-        ValueError: unknown task or camera, or a bad distractor count / image size.
+        ValueError: unknown task or camera, or a bad distractor count / image size
+            (more distractors than fit on the table:
+            :class:`~sir_pyg.envs.tabletop.DistractorPlacementError`).
         RuntimeError: no headless GL backend (only when ``render``).
     """
     spec = get_task(task)
@@ -231,8 +236,13 @@ def make_env(
     unknown = [c for c in cams if c not in CAMERAS]
     if unknown or not cams:
         raise ValueError(f"unknown camera(s) {unknown or list(cams)}; choose from {list(CAMERAS)}")
-    if not 0 <= distractors <= len(DISTRACTOR_OBJECTS):
-        raise ValueError(f"distractors must be in 0..{len(DISTRACTOR_OBJECTS)}, got {distractors}")
+    if not isinstance(distractors, int) or distractors < 0:
+        raise ValueError(f"distractors must be an integer >= 0, got {distractors!r}")
+    if distractors > len(DISTRACTOR_OBJECTS):
+        raise ValueError(
+            f"distractors={distractors} is more than fit on the table: at most "
+            f"{len(DISTRACTOR_OBJECTS)} (one of each of DISTRACTOR_OBJECTS)"
+        )
     hw = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
     if len(hw) != 2 or min(hw) <= 0:
         raise ValueError(f"image_size must be a positive int or (H, W), got {image_size!r}")
@@ -242,7 +252,9 @@ def make_env(
 
     try:
         env = TabletopEnv(
-            objects=SCENE_OBJECTS + DISTRACTOR_OBJECTS[:distractors],
+            objects=SCENE_OBJECTS,
+            distractors=DISTRACTOR_OBJECTS[:distractors],
+            keep_clear=(*spec.objects, *spec.targets),
             marks=tuple(m for m in SCENE_MARKS if m.name in spec.scene_marks),
             floor_as_node=floor_as_node,
             seed=seed,

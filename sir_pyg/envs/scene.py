@@ -48,6 +48,14 @@ class ObjectSpec:
         """The name as words: ``"red_cube"`` → ``"red cube"``."""
         return self.name.replace("_", " ")
 
+    @property
+    def horizontal_radius(self) -> float:
+        """Radius of the object's footprint on the table (any yaw), as robosuite's
+        ``MujocoObject.horizontal_radius``: a box's half diagonal, else the radius."""
+        if self.shape == "box":
+            return float((self.size[0] ** 2 + self.size[1] ** 2) ** 0.5)
+        return float(self.size[0])
+
     def build(self) -> Any:
         """The robosuite ``MujocoObject`` (fixed size: the model is the same every episode)."""
         from robosuite.models.objects import BallObject, BoxObject, CylinderObject
@@ -114,3 +122,16 @@ SCENE_MARKS: tuple[MarkSpec, ...] = (
     MarkSpec("purple_mark", (0.55, 0.2, 0.75, 1.0), (0.0, 0.30)),
     MarkSpec("navy_mark", (0.1, 0.1, 0.45, 1.0), (0.0, -0.30)),
 )
+
+
+#: Half extents ``(x, y)`` (metres, around the table centre) of the region distractors are
+#: placed in: the objects' region (``±0.16 × ±0.22``) widened to the marks' rows, all of it
+#: in view of at least one fixed camera.
+DISTRACTOR_RANGE: tuple[float, float] = (0.18, 0.34)
+#: Minimum gap (metres) between a distractor's footprint and any other object's footprint
+#: or any mark.
+DISTRACTOR_GAP = 0.01
+#: Minimum gap (metres) between a distractor's footprint and the footprint of an instructed
+#: object or an instructed mark: room for the open fingers (±4.5 cm from the grasp centre)
+#: and for a toppled cylinder.
+DISTRACTOR_CLEARANCE = 0.05

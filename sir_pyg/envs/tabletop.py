@@ -2,7 +2,9 @@
 
 :class:`TabletopEnv` adapts the structure of robosuite's ``Lift`` to several named objects
 (:class:`ObjectSpec`), placed without overlaps by robosuite's ``UniformRandomSampler``
-(seeded through robosuite's ``seed``), and two fixed cameras left and right of the table
+(seeded through robosuite's ``seed``), optional distractor objects placed after them
+(:meth:`TabletopEnv.place_distractors`: no overlaps, clear of the instructed objects and
+marks), and two fixed cameras left and right of the table
 (:data:`FIXED_CAMERAS`). Rendering is done here, not through robosuite's observables, so an
 observation costs render time only when one is asked for (:meth:`TabletopEnv.render_frames`):
 
@@ -35,6 +37,9 @@ from robosuite.utils.placement_samplers import UniformRandomSampler
 
 from sir_pyg.envs.scene import (
     CAMERA_FOVY,
+    DISTRACTOR_CLEARANCE,
+    DISTRACTOR_GAP,
+    DISTRACTOR_RANGE,
     FIXED_CAMERAS,
     FLOOR,
     GRIPPER,
@@ -44,6 +49,13 @@ from sir_pyg.envs.scene import (
     MarkSpec,
     ObjectSpec,
 )
+
+#: Candidate positions drawn per distractor before :class:`DistractorPlacementError`.
+DISTRACTOR_CANDIDATES = 4096
+
+
+class DistractorPlacementError(ValueError):
+    """The distractors do not fit on the table (no overlap, clear of the task)."""
 
 
 def look_at_quat(pos: Sequence[float], target: Sequence[float]) -> np.ndarray:
@@ -131,8 +143,23 @@ class TabletopEnv(ManipulationEnv):
         floor_as_node: give floor and walls the instance name ``"floor"`` (default:
             background ``0``).
         marks: flat visual-only target regions on the table (default: none).
+        distractors: extra objects placed after ``objects`` (default: none), see
+            :meth:`place_distractors`.
+        keep_clear: names of the instructed objects and marks the distractors keep
+            ``distractor_clearance`` away from (default: none).
+        distractor_range: ``(x_half, y_half)`` of the distractors' region around the table
+            centre, metres (default: :data:`~sir_pyg.envs.scene.DISTRACTOR_RANGE`).
+        distractor_gap: minimum gap between a distractor's footprint and any other object
+            or mark, metres (default: :data:`~sir_pyg.envs.scene.DISTRACTOR_GAP`).
+        distractor_clearance: minimum gap between a distractor's footprint and a
+            ``keep_clear`` object or mark, metres (default:
+            :data:`~sir_pyg.envs.scene.DISTRACTOR_CLEARANCE`).
         seed: robosuite's seed (placements and robot initialisation noise).
         **kwargs: passed to :class:`ManipulationEnv` (robots default to ``"Panda"``).
+
+    Raises:
+        ValueError: duplicate names, or a ``keep_clear`` name that is no object or mark.
+        DistractorPlacementError: the distractors do not fit (raised by a reset).
     """
 
     def __init__(
@@ -142,16 +169,37 @@ class TabletopEnv(ManipulationEnv):
         floor_as_node: bool = False,
         table_full_size: tuple[float, float, float] = (0.8, 0.8, 0.05),
         marks: Sequence[MarkSpec] = (),
+        distractors: Sequence[ObjectSpec] = (),
+        keep_clear: Sequence[str] = (),
+        distractor_range: tuple[float, float] = DISTRACTOR_RANGE,
+        distractor_gap: float = DISTRACTOR_GAP,
+        distractor_clearance: float = DISTRACTOR_CLEARANCE,
         seed: int | None = None,
         **kwargs: object,
     ) -> None:
-        names = [o.name for o in objects]
+        names = [o.name for o in (*objects, *distractors)]
         if len(set(names)) != len(names):
-            raise ValueError(f"object names must be unique, got {names}")
-        self.object_specs = tuple(objects)
+            raise ValueError(f"object and distractor names must be unique, got {names}")
+        self.n_scene_objects = len(objects)
+        self.object_specs = (*objects, *distractors)
         self.mark_specs = tuple(marks)
         if len({m.name for m in self.mark_specs} | set(names)) != len(names) + len(marks):
             raise ValueError(f"mark names must be unique and differ from the objects': {marks}")
+        unknown = sorted(set(keep_clear) - set(names) - {m.name for m in self.mark_specs})
+        if unknown:
+            raise ValueError(
+                f"keep_clear names {unknown} are no object or mark of this scene "
+                f"(objects {names}, marks {[m.name for m in self.mark_specs]})"
+            )
+        if min(distractor_range) <= 0 or distractor_gap < 0 or distractor_clearance < 0:
+            raise ValueError(
+                f"distractor_range must be positive and the gaps >= 0, got {distractor_range}, "
+                f"gap={distractor_gap}, clearance={distractor_clearance}"
+            )
+        self.keep_clear = frozenset(keep_clear)
+        self.distractor_range = distractor_range
+        self.distractor_gap = distractor_gap
+        self.distractor_clearance = distractor_clearance
         self.placement_range = placement_range
         self.floor_as_node = floor_as_node
         self.table_full_size = table_full_size
@@ -203,7 +251,7 @@ class TabletopEnv(ManipulationEnv):
         self.objects = [spec.build() for spec in self.object_specs]
         self.placement_initializer = UniformRandomSampler(
             name="ObjectSampler",
-            mujoco_objects=self.objects,
+            mujoco_objects=self.objects[: self.n_scene_objects],
             x_range=[-self.placement_range[0], self.placement_range[0]],
             y_range=[-self.placement_range[1], self.placement_range[1]],
             rotation=None,
@@ -233,10 +281,75 @@ class TabletopEnv(ManipulationEnv):
     def _reset_internal(self) -> None:
         super()._reset_internal()
         if not self.deterministic_reset:
-            for pos, quat, obj in self.placement_initializer.sample().values():
+            placed = list(self.placement_initializer.sample().values())
+            xy = {obj.name: np.asarray(pos[:2]) for pos, _, obj in placed}
+            placed += self.place_distractors(xy)
+            for pos, quat, obj in placed:
                 self.sim.data.set_joint_qpos(
                     obj.joints[0], np.concatenate([np.asarray(pos), np.asarray(quat)])
                 )
+
+    def place_distractors(
+        self, placed: dict[str, np.ndarray]
+    ) -> list[tuple[np.ndarray, np.ndarray, MujocoObject]]:
+        """Positions ``(pos, quat wxyz, object)`` of the distractors, drawn from ``self.rng``.
+
+        Each distractor in turn takes the first of up to :data:`DISTRACTOR_CANDIDATES`
+        uniform candidates in ``distractor_range`` (footprint inside it) whose footprint
+        keeps ``distractor_gap`` from every placed object and every mark, and
+        ``distractor_clearance`` from the ``keep_clear`` objects and marks (the instructed
+        ones); its yaw is uniform. Deterministic given the random stream, so by seed.
+
+        Args:
+            placed: world ``(x, y)`` of the objects placed so far, by name.
+
+        Raises:
+            DistractorPlacementError: no candidate fits (names the distractor, how many
+                were placed and the region).
+        """
+        distractors = list(zip(self.object_specs, self.objects))[self.n_scene_objects :]
+        if not distractors:
+            return []
+        centre = self.table_offset[:2]
+        half = np.asarray(self.distractor_range, dtype=np.float64)
+        discs = [
+            (xy, self.spec(n).horizontal_radius, n in self.keep_clear) for n, xy in placed.items()
+        ]
+        squares = [
+            (centre + np.asarray(m.center), m.half_size, m.name in self.keep_clear)
+            for m in self.mark_specs
+        ]
+        out = []
+        for k, (spec, obj) in enumerate(distractors):
+            r = spec.horizontal_radius
+            lo, hi = centre - half + r, centre + half - r
+            if np.any(hi < lo):  # the region is narrower than the distractor
+                cand, ok = np.zeros((1, 2)), np.zeros(1, dtype=bool)
+            else:
+                cand = self.rng.uniform(lo, hi, size=(DISTRACTOR_CANDIDATES, 2))
+                ok = np.ones(len(cand), dtype=bool)
+            for xy, r_o, clear in discs:
+                gap = self.distractor_clearance if clear else self.distractor_gap
+                ok &= np.linalg.norm(cand - xy, axis=1) >= r + r_o + gap
+            for c, h, clear in squares:
+                gap = self.distractor_clearance if clear else self.distractor_gap
+                d = np.maximum(np.abs(cand - c) - h, 0.0)
+                ok &= np.linalg.norm(d, axis=1) >= r + gap
+            if not ok.any():
+                raise DistractorPlacementError(
+                    f"distractor {spec.name!r} ({k + 1} of {len(distractors)}) does not fit on "
+                    f"the table: none of {DISTRACTOR_CANDIDATES} candidates in the region "
+                    f"±{half[0]:.2f} × ±{half[1]:.2f} m keeps {self.distractor_gap} m from the "
+                    f"other objects and marks and {self.distractor_clearance} m from "
+                    f"{sorted(self.keep_clear)}; use fewer distractors"
+                )
+            xy = cand[int(np.argmax(ok))]
+            yaw = float(self.rng.uniform(0.0, 2.0 * np.pi))
+            z = self.table_offset[2] + 0.002 - float(obj.bottom_offset[-1])
+            quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+            out.append((np.array([xy[0], xy[1], z]), quat, obj))
+            discs.append((xy, r, False))
+        return out
 
     def reseed(self, seed: int) -> None:
         """Restart the random stream of placements and robot noise from ``seed``."""
