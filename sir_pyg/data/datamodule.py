@@ -8,6 +8,7 @@ from pathlib import Path
 import lightning as L
 import numpy as np
 import torch
+from lightning.pytorch.utilities import rank_zero_info
 from torch import Tensor
 from torch.utils.data import Subset
 from torch_geometric.loader import DataLoader
@@ -16,6 +17,56 @@ from sir_pyg import constants as c
 from sir_pyg.data.hdf5 import DemoReader
 from sir_pyg.data.scene_graph_config import SceneGraphConfig
 from sir_pyg.data.window_dataset import DemoWindowDataset
+from sir_pyg.text import make_text_encoder
+
+#: The embedded suite's OSC_POSE action size and proprioception size (eef position 3,
+#: quaternion 4, finger joints 2), used for model sizes before the demo file exists.
+SUITE_ACTION_DIM = 7
+SUITE_PROPRIO_DIM = 9
+
+
+@dataclass(frozen=True)
+class DemoCollection:
+    """Settings for creating (or completing) the demo file with the embedded suite's
+    scripted experts when the data module prepares its data (see
+    :func:`sir_pyg.envs.collect.collect`; resumable).
+
+    Args:
+        tasks: task ids or family names (``"lift"``) or ``"all"``.
+        demos_per_task: successful demos per task.
+        workers: rendering processes. (default: ``2``)
+        seed: base collection seed. (default: ``0``)
+        noise: expert action noise std. (default: ``0.0``)
+        image_size: square image side. (default: ``128``)
+        max_steps: control steps per attempt. (default: ``200``)
+    """
+
+    tasks: tuple[str, ...] = ("lift",)
+    demos_per_task: int = 20
+    workers: int = 2
+    seed: int = 0
+    noise: float = 0.0
+    image_size: int = 128
+    max_steps: int = 200
+
+
+@dataclass(frozen=True)
+class EncoderPretraining:
+    """How :func:`ensure_encoder` trains a missing encoder.
+
+    Args:
+        max_epochs: training epochs. (default: ``5``)
+        batch_size: objects per batch. (default: ``128``)
+        every: use every ``every``-th demo step (the paper: 10). (default: ``10``)
+        crop_encoder: ``resnet8`` or ``resnet18``. (default: ``"resnet8"``)
+        seed: training seed. (default: ``0``)
+    """
+
+    max_epochs: int = 5
+    batch_size: int = 128
+    every: int = 10
+    crop_encoder: str = "resnet8"
+    seed: int = 0
 
 
 @dataclass(frozen=True)
@@ -29,6 +80,29 @@ class ActionStats:
 
     def to_dict(self) -> dict[str, Tensor]:
         return {"mean": self.mean, "std": self.std, "min": self.min, "max": self.max}
+
+
+def suite_tasks(names: tuple[str, ...] | list[str]) -> list[str]:
+    """Embedded-suite task ids from task ids, family names (``"lift"``) or ``"all"``."""
+    from sir_pyg.envs.tasks import FAMILIES, TASKS
+
+    out: list[str] = []
+    for name in names:
+        if name == "all":
+            ids = sorted(TASKS)
+        elif name in FAMILIES:
+            ids = sorted(t for t, spec in TASKS.items() if spec.family == name)
+        elif name in TASKS:
+            ids = [name]
+        else:
+            raise ValueError(
+                f"data.collect.tasks: unknown task or family {name!r}; families: "
+                f"{sorted(FAMILIES)}, tasks: {sorted(TASKS)}"
+            )
+        out.extend(t for t in ids if t not in out)
+    if not out:
+        raise ValueError("data.collect.tasks is empty")
+    return out
 
 
 def split_demos(demos: list[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
@@ -60,6 +134,12 @@ class DemoDataModule(L.LightningDataModule):
         num_workers: DataLoader workers. (default: ``0``)
         seed: split seed. (default: ``0``)
         cache_dir: processed-sample cache (default: beside the data file).
+        collect: create/complete the demo file with the embedded suite when set.
+            (default: ``None``: the file must exist)
+        pretrain: train missing crop/point encoder checkpoints named by ``scene_graph``
+            from the demos when set. (default: ``None``: they must exist)
+        proprio: give the model proprioception (``proprio_dim`` > 0). (default: ``False``)
+        progress: progress bars while collecting/processing. (default: ``True``)
     """
 
     def __init__(
@@ -74,8 +154,14 @@ class DemoDataModule(L.LightningDataModule):
         num_workers: int = 0,
         seed: int = 0,
         cache_dir: str | None = None,
+        collect: DemoCollection | None = None,
+        pretrain: EncoderPretraining | None = None,
+        proprio: bool = False,
+        progress: bool = True,
     ) -> None:
         super().__init__()
+        if batch_size < 1:
+            raise ValueError(f"data.batch_size must be >= 1, got {batch_size}")
         self.data_path = Path(data_path)
         self.scene_graph = scene_graph or SceneGraphConfig()
         self.text_encoder = text_encoder
@@ -86,10 +172,57 @@ class DemoDataModule(L.LightningDataModule):
         self.num_workers = num_workers
         self.seed = seed
         self.cache_dir = cache_dir
+        self.collect = collect
+        self.pretrain = pretrain
+        self.proprio = proprio
+        self.progress = progress
         self.dataset: DemoWindowDataset | None = None
         self.train_demos: list[str] = []
         self.val_demos: list[str] = []
         self.action_stats: ActionStats | None = None
+
+    def prepare_data(self) -> None:
+        """Collect missing demos (``collect``), then pre-train missing encoders
+        (``pretrain``); both keep what an earlier, killed run finished."""
+        if self.collect is not None:
+            from sir_pyg.envs.collect import collect
+
+            col = self.collect
+            report = collect(
+                self.data_path,
+                suite_tasks(col.tasks),
+                col.demos_per_task,
+                seed=col.seed,
+                workers=col.workers,
+                cameras=list(self.scene_graph.cameras),
+                image_size=col.image_size,
+                noise=col.noise,
+                max_steps=col.max_steps,
+                progress=self.progress,
+            )
+            if report.written:
+                rank_zero_info(str(report))
+        if not self.data_path.is_file():
+            raise FileNotFoundError(
+                f"demo file {str(self.data_path)!r} does not exist; collect it with "
+                "`python -m sir_pyg.envs.collect --out ...` or set data.collect"
+            )
+        sg = self.scene_graph
+        for kind, path, dim in (
+            ("crops", sg.crop_encoder, sg.crop_dim),
+            ("points", sg.point_encoder, sg.point_dim),
+        ):
+            if path is None or Path(path).is_file():
+                continue
+            if self.pretrain is None:
+                raise FileNotFoundError(
+                    f"encoder checkpoint {path!r} (scene_graph) does not exist; pre-train it "
+                    "(conf/pretrain/) or set data.pretrain"
+                )
+            from sir_pyg.pretrain.ensure import ensure_encoder
+
+            rank_zero_info(f"pre-training the {kind} encoder -> {path}")
+            ensure_encoder(kind, path, self.data_path, dim, self.pretrain, list(sg.cameras))
 
     def setup(self, stage: str | None = None) -> None:
         if self.dataset is not None:
@@ -101,6 +234,7 @@ class DemoDataModule(L.LightningDataModule):
             chunk=self.chunk,
             stride=self.stride,
             cache_dir=self.cache_dir,
+            progress=self.progress,
         )
         self.train_demos, self.val_demos = split_demos(
             self.dataset.demos, self.val_fraction, self.seed
@@ -147,11 +281,36 @@ class DemoDataModule(L.LightningDataModule):
         return self.scene_graph.edge_dim
 
     @property
+    def views(self) -> list[str]:
+        return ["fusion"] if self.scene_graph.views == "fusion" else list(self.scene_graph.cameras)
+
+    @property
     def goal_dim(self) -> int:
-        assert self.dataset is not None, "call setup() first"
-        return self.dataset.goal_dim
+        if self.dataset is not None:
+            return self.dataset.goal_dim
+        return int(make_text_encoder(self.text_encoder).dim)
 
     @property
     def action_dim(self) -> int:
-        assert self.dataset is not None, "call setup() first"
-        return self.dataset.action_dim
+        """From the demo file when it exists, else the embedded suite's OSC_POSE size."""
+        if self.dataset is not None:
+            return self.dataset.action_dim
+        shape = self._file_shape(c.HDF5_ACTIONS)
+        return shape[-1] if shape else SUITE_ACTION_DIM
+
+    @property
+    def proprio_dim(self) -> int:
+        """0 unless ``proprio``; then from the demo file, else the embedded suite's size."""
+        if not self.proprio:
+            return 0
+        shape = self._file_shape(f"{c.HDF5_OBS}/{c.OBS_PROPRIO}")
+        return shape[-1] if shape else SUITE_PROPRIO_DIM
+
+    def _file_shape(self, key: str) -> tuple[int, ...] | None:
+        if not self.data_path.is_file():
+            return None
+        with DemoReader(self.data_path) as reader:
+            demos = reader.demo_keys
+            if not demos:
+                return None
+            return reader.dataset_shape(demos[0], key)

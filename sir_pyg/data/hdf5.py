@@ -540,6 +540,13 @@ class DemoReader:
             raise DemoFileError(f"{self.path}: {demo} '{key}' is not a dataset")
         return ds
 
+    def dataset_shape(self, demo: str, key: str) -> tuple[int, ...] | None:
+        """Shape of ``demo``'s dataset ``key`` (e.g. ``"obs/robot0_proprio"``), ``None`` if
+        absent."""
+        group = self._group(demo)
+        ds = group.get(key)
+        return tuple(int(n) for n in ds.shape) if isinstance(ds, h5py.Dataset) else None
+
     def num_steps(self, demo: str) -> int:
         """Number of steps ``T`` (length of ``actions``).
 

@@ -26,7 +26,7 @@ from sir_pyg.text import TextEncoder, make_text_encoder
 from sir_pyg.text.base import EmbeddingCache
 
 #: Bump when the cache layout changes (old caches are then rebuilt, never misread).
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 FUSION_KEY = "fusion"
 
 Sample: TypeAlias = "dict[str, Data] | Data"
@@ -42,6 +42,40 @@ def action_chunk(actions: np.ndarray, t: int, chunk: int) -> tuple[np.ndarray, n
         pad = np.repeat(actions[-1:], chunk - len(window), axis=0)
         window = np.concatenate([window, pad], axis=0)
     return window.astype(np.float32), valid
+
+
+def with_sample_fields(
+    out: dict[str, Data] | Data,
+    fusion: bool,
+    goal: Tensor,
+    proprio: np.ndarray | None = None,
+    action: np.ndarray | None = None,
+    action_mask: np.ndarray | None = None,
+    step: int | None = None,
+) -> Sample:
+    """Copies of the transform's graph(s) with the graph-level fields every view carries:
+    ``goal [1, G]``, ``proprio [1, P]`` (when given), ``action [1, T, Da]``,
+    ``action_mask [1, T]`` and ``step [1]`` (training only). Shared by the dataset and the
+    rollout agent, so both build identical samples."""
+    views = {FUSION_KEY: out} if fusion else out
+    if not isinstance(views, dict):
+        raise TypeError(f"expected a dict of per-view graphs, got {type(out).__name__}")
+    result: dict[str, Data] = {}
+    for cam, g in views.items():
+        g = g.clone()
+        g[c.GOAL] = goal.view(1, -1).float()
+        if proprio is not None:
+            g[c.PROPRIO] = torch.as_tensor(np.asarray(proprio), dtype=torch.float32).view(1, -1)
+        if action is not None:
+            g[c.ACTION] = torch.from_numpy(np.asarray(action, dtype=np.float32)).unsqueeze(0)
+        if action_mask is not None:
+            g[c.ACTION_MASK] = torch.from_numpy(np.asarray(action_mask, dtype=bool)).unsqueeze(0)
+        if step is not None:
+            g[c.STEP] = torch.tensor([step])
+        if "present" in g:
+            del g.present
+        result[cam] = g
+    return result[FUSION_KEY] if fusion else result
 
 
 class DemoWindowDataset(Dataset):
@@ -143,17 +177,19 @@ class DemoWindowDataset(Dataset):
                     cams = list(self.config.cameras)
                     frames = [reader.observation(demo, t, cameras=cams) for t in group]
                     outputs = self._transform_frames(transform, frames, demo, group)
-                    for t, out in zip(group, outputs):
+                    for t, frame, out in zip(group, frames, outputs):
                         window, valid = action_chunk(actions, t, self.chunk)
-                        views = {FUSION_KEY: out} if fusion else out
+                        sample = with_sample_fields(
+                            out,
+                            fusion,
+                            goal,
+                            proprio=frame.proprio,
+                            action=window,
+                            action_mask=valid,
+                            step=t,
+                        )
+                        views = {FUSION_KEY: sample} if fusion else sample
                         for cam, g in views.items():
-                            g = g.clone()
-                            g[c.ACTION] = torch.from_numpy(window).unsqueeze(0)
-                            g.action_mask = torch.from_numpy(valid).unsqueeze(0)
-                            g[c.GOAL] = goal
-                            g.step = torch.tensor([t])
-                            if "present" in g:
-                                del g.present
                             graphs.setdefault(cam, []).append(g)
                         demo_of.append(i)
                         steps.append(t)

@@ -1,0 +1,108 @@
+# The main job: SIR on the embedded robosuite tabletop suite (lift family, 5 instructions).
+#
+#   lightning fit -c conf/sir.yaml          (make train does this on a fresh machine)
+#
+# SIR = FiLMDecoder node scorer + per-task top-k (k = number of instruction-relevant nodes)
+# + soft-histogram loss (0.1) + instruction-grounded L1, two SparseGATv2 layers, crop (ResNet8,
+# 37-d) + box node features, Split-View (one graph per camera), MDT-style diffusion head.
+# On a fresh machine the data module collects the demos with the scripted experts and
+# pre-trains the crop encoder (both resumable), then builds the scene-graph cache.
+# Resume a killed run: lightning fit -c conf/sir.yaml --ckpt_path last
+# Variants stack on top: lightning fit -c conf/sir.yaml -c conf/variants/topk.yaml
+seed_everything: 0
+trainer:
+  accelerator: auto
+  devices: 1
+  max_epochs: 12
+  log_every_n_steps: 20
+  gradient_clip_val: 1.0
+  default_root_dir: runs/sir
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args:
+      save_dir: runs/sir
+      name: tensorboard
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: runs/sir/checkpoints
+        filename: "epoch{epoch:03d}-val{val/loss:.4f}"
+        auto_insert_metric_name: false
+        monitor: val/loss
+        mode: min
+        save_top_k: 1
+        save_last: true
+        every_n_epochs: 1
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+    - class_path: sir_pyg.training.SceneGraphImageLogger
+      init_args:
+        every_n_epochs: 2
+    - class_path: sir_pyg.training.RolloutEvaluation
+      init_args:
+        tasks: [lift]
+        episodes: 6
+        every_n_epochs: 0
+        at_fit_end: true
+        compare_untrained: true
+        workers: 2
+        out_dir: runs/sir/rollouts
+model:
+  class_path: sir_pyg.training.PolicyModule
+  init_args:
+    observation: graph
+    head: diffusion
+    chunk: 10
+    token_dim: 128
+    graph:
+      variant: sir
+      hidden_channels: 128
+      out_channels: 128
+      heads: 4
+      scorer_hidden_channels: 64
+      scorer_layers: 2
+      histogram_weight: 0.1
+      grounding_weight: 1.0
+      shared: true
+    head_kwargs:
+      width: 128
+      encoder_layers: 2
+      decoder_layers: 3
+      heads: 4
+      sampling_steps: 10
+    normalization: minmax
+    lr: 0.0003
+    weight_decay: 0.001
+    warmup_fraction: 0.05
+    warmup_start: 0.1
+    decay_every_fraction: 0.1
+    decay_factor: 0.7
+data:
+  class_path: sir_pyg.data.datamodule.DemoDataModule
+  init_args:
+    data_path: data/tabletop_lift.hdf5
+    text_encoder: minilm
+    chunk: 10
+    batch_size: 64
+    val_fraction: 0.1
+    num_workers: 0
+    proprio: true
+    collect:
+      tasks: [lift]
+      demos_per_task: 20
+      workers: 2
+      noise: 0.0
+    pretrain:
+      max_epochs: 4
+      batch_size: 128
+      every: 10
+      crop_encoder: resnet8
+    scene_graph:
+      modalities: [crop, box]
+      views: split
+      cameras: [agentview_left, agentview_right]
+      crop_encoder: data/encoders/crop_resnet8.pt
+      crop_dim: 37
+      min_pixels: 10
+      opening: 3

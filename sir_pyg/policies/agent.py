@@ -1,0 +1,113 @@
+"""From an environment observation to an action chunk: the policy's rollout agent.
+
+:class:`PolicyAgent` applies the *same* observation transform and sample fields as the
+training dataset (:func:`sir_pyg.data.window_dataset.with_sample_fields`), runs the policy
+and reports the sub-graph of each view. It implements
+:class:`~sir_pyg.policies.base.RolloutAgent`, so the rollout runner needs no torch or
+Lightning knowledge.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch_geometric.data import Batch, Data
+
+from sir_pyg import constants as c
+from sir_pyg.data.observation import Observation
+from sir_pyg.data.scene_graph_config import SceneGraphConfig
+from sir_pyg.data.window_dataset import with_sample_fields
+from sir_pyg.policies.base import ObsBatch, ObservationEncoding, ViewSubgraph
+from sir_pyg.policies.policy import Policy
+from sir_pyg.text import TextEncoder, make_text_encoder
+from sir_pyg.text.base import EmbeddingCache
+
+
+def collate_sample(sample: dict[str, Data] | Data) -> ObsBatch:
+    """A one-sample batch in the layout PyG's ``DataLoader`` produces."""
+    if isinstance(sample, dict):
+        return {view: Batch.from_data_list([g]) for view, g in sample.items()}
+    return Batch.from_data_list([sample])
+
+
+def subgraphs(enc: ObservationEncoding, index: int = 0) -> dict[str, ViewSubgraph]:
+    """The kept sub-graph of graph ``index`` of every view of an encoding."""
+    out: dict[str, ViewSubgraph] = {}
+    for view, mask in enc.node_masks.items():
+        graphs = enc.graphs[view]
+        sel = mask.batch == index
+        names = graphs[c.NAMES][index] if c.NAMES in graphs else []
+        out[view] = ViewSubgraph(
+            names=[str(n) for n in names],
+            kept=mask.mask[sel].tolist(),
+            score=[round(float(v), 5) for v in mask.score[sel]],
+            weight=[round(float(v), 5) for v in mask.weight[sel]],
+        )
+    return out
+
+
+class PolicyAgent:
+    """Runs a :class:`Policy` on live observations.
+
+    Args:
+        policy: the trained policy (put in eval mode here).
+        scene_graph: the data's observation transform settings (from training).
+        text_encoder: goal encoder (name or instance; must be the one used in training).
+        seed: seed of the action sampler (each :meth:`reset` restarts it). (default: ``0``)
+    """
+
+    def __init__(
+        self,
+        policy: Policy,
+        scene_graph: SceneGraphConfig,
+        text_encoder: TextEncoder | str = "minilm",
+        seed: int = 0,
+    ) -> None:
+        self.policy = policy.eval()
+        self.config = scene_graph
+        self.transform = scene_graph.build_transform()
+        self.text = (
+            make_text_encoder(text_encoder) if isinstance(text_encoder, str) else text_encoder
+        )
+        if self.text.dim != policy.goal_dim:
+            raise ValueError(
+                f"text encoder {self.text.name!r} gives {self.text.dim}-d goals, the policy "
+                f"expects {policy.goal_dim}"
+            )
+        self.goals = EmbeddingCache(self.text)
+        self.seed = seed
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self.generator.manual_seed(self.seed)
+
+    def batch(self, obs: Observation) -> ObsBatch:
+        """The one-sample policy input of an observation."""
+        out = self.transform(obs)
+        single = not isinstance(out, dict)
+        proprio = obs.proprio if self.policy.proprio_dim > 0 else None
+        if self.policy.proprio_dim > 0 and proprio is None:
+            raise ValueError("the policy uses proprioception but the observation has none")
+        sample = with_sample_fields(out, single, self.goals[obs.instruction], proprio=proprio)
+        return collate_sample(sample)
+
+    def plan(self, obs: Observation) -> tuple[np.ndarray, dict[str, ViewSubgraph]]:
+        device = next(self.policy.parameters()).device
+        batch = self.batch(obs)
+        batch = (
+            {k: v.to(device) for k, v in batch.items()}
+            if isinstance(batch, dict)
+            else batch.to(device)
+        )
+        actions, enc = self.policy.plan(batch, generator=self._generator(device))
+        chunk = actions[0, : self.policy.n_action_steps].detach().cpu().numpy().astype(np.float64)
+        return chunk, subgraphs(enc)
+
+    def _generator(self, device: torch.device) -> Any:
+        return self.generator if device.type == "cpu" else None
+
+    def __repr__(self) -> str:
+        return f"{self.__class__.__name__}(views={self.config.views}, text={self.text.name!r})"

@@ -1,0 +1,284 @@
+"""MDT-style diffusion action head: EDM preconditioning, log-logistic training noise, a
+10-step deterministic (DDIM-type) sampler."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from sir_pyg import constants as c
+from sir_pyg.policies.base import ActionHead
+
+
+def log_logistic_sigmas(
+    n: int,
+    loc: float,
+    scale: float,
+    sigma_min: float,
+    sigma_max: float,
+    generator: torch.Generator | None = None,
+    device: torch.device | None = None,
+) -> Tensor:
+    r"""``n`` noise levels with :math:`\ln\sigma \sim \text{Logistic}(loc, scale)` truncated
+    to :math:`[\sigma_{\min}, \sigma_{\max}]` (sampled by inverting the truncated CDF)."""
+
+    def cdf(s: float) -> float:
+        return 1.0 / (1.0 + math.exp(-(math.log(s) - loc) / scale))
+
+    lo, hi = cdf(sigma_min), cdf(sigma_max)
+    u = torch.rand(n, generator=generator, device=device) * (hi - lo) + lo
+    u = u.clamp(1e-7, 1 - 1e-7)
+    return torch.exp(loc + scale * torch.logit(u)).clamp(sigma_min, sigma_max)
+
+
+def exponential_sigmas(steps: int, sigma_max: float, sigma_min: float) -> Tensor:
+    """``steps`` noise levels log-spaced from ``sigma_max`` to ``sigma_min``, then 0."""
+    s = torch.exp(torch.linspace(math.log(sigma_max), math.log(sigma_min), steps))
+    return torch.cat([s, s.new_zeros(1)])
+
+
+class _SigmaEmbedding(nn.Module):
+    """Fourier features of :math:`c_\\text{noise} = \\ln(\\sigma)/4`, then an MLP."""
+
+    freqs: Tensor
+
+    def __init__(self, width: int, frequencies: int = 64) -> None:
+        super().__init__()
+        self.register_buffer("freqs", torch.randn(frequencies) * 16.0, persistent=True)
+        self.mlp = nn.Sequential(
+            nn.Linear(2 * frequencies, width), nn.SiLU(), nn.Linear(width, width)
+        )
+
+    def forward(self, c_noise: Tensor) -> Tensor:
+        angle = 2 * math.pi * c_noise[:, None] * self.freqs[None]
+        return self.mlp(torch.cat([angle.cos(), angle.sin()], dim=-1))
+
+
+class _AdaLNDecoderLayer(nn.Module):
+    """Self-attention over action tokens, cross-attention to the condition, MLP; each
+    pre-norm modulated (shift, scale, gate) by the noise embedding (AdaLN-Zero)."""
+
+    def __init__(self, width: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=False)
+        self.self_attn = nn.MultiheadAttention(width, heads, dropout=dropout, batch_first=True)
+        self.norm2 = nn.LayerNorm(width)
+        self.cross_attn = nn.MultiheadAttention(width, heads, dropout=dropout, batch_first=True)
+        self.norm3 = nn.LayerNorm(width, elementwise_affine=False)
+        self.mlp = nn.Sequential(
+            nn.Linear(width, 4 * width), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * width, width)
+        )
+        ada = nn.Linear(width, 6 * width)
+        nn.init.zeros_(ada.weight)
+        nn.init.zeros_(ada.bias)
+        self.ada = nn.Sequential(nn.SiLU(), ada)
+
+    def forward(self, h: Tensor, memory: Tensor, emb: Tensor) -> Tensor:
+        s1, g1, b1, s2, g2, b2 = self.ada(emb)[:, None].chunk(6, dim=-1)
+        x = self.norm1(h) * (1 + s1) + b1
+        h = h + g1 * self.self_attn(x, x, x, need_weights=False)[0]
+        x = self.norm2(h)
+        h = h + self.cross_attn(x, memory, memory, need_weights=False)[0]
+        x = self.norm3(h) * (1 + s2) + b2
+        return h + g2 * self.mlp(x)
+
+
+class DiffusionHead(ActionHead):
+    r"""Diffusion action generator in the style of MDT (Reuss et al.), as used by SIR.
+
+    A transformer encoder reads the condition tokens (goal, one token per view embedding,
+    optional proprioception); a decoder over :math:`T` noisy action tokens, each layer
+    modulated by the noise level (AdaLN), cross-attends to it and predicts
+    :math:`F_\theta`. EDM preconditioning (Karras et al. 2022) with
+    :math:`\sigma_\text{data}`:
+
+    .. math::
+        D_\theta(\mathbf{a}; \sigma) = c_\text{skip}(\sigma)\,\mathbf{a} +
+        c_\text{out}(\sigma)\,F_\theta\big(c_\text{in}(\sigma)\,\mathbf{a};\,
+        c_\text{noise}(\sigma)\big),
+
+    .. math::
+        c_\text{skip} = \frac{\sigma_d^2}{\sigma^2 + \sigma_d^2},\quad
+        c_\text{out} = \frac{\sigma\,\sigma_d}{\sqrt{\sigma^2 + \sigma_d^2}},\quad
+        c_\text{in} = \frac{1}{\sqrt{\sigma^2 + \sigma_d^2}},\quad
+        c_\text{noise} = \tfrac{1}{4}\ln\sigma .
+
+    Training draws :math:`\ln\sigma` from a logistic distribution (location
+    :math:`\ln\sigma_d`, scale ``sigma_scale``) truncated to
+    :math:`[\sigma_{\min}, \sigma_{\max}]` and minimises
+    :math:`\lambda(\sigma)\lVert D_\theta(\mathbf{a} + \sigma\epsilon; \sigma) -
+    \mathbf{a}\rVert^2` with :math:`\lambda = (\sigma^2 + \sigma_d^2)/(\sigma\sigma_d)^2`
+    over the valid steps. Sampling integrates the probability-flow ODE with
+    ``sampling_steps`` Euler (DDIM) steps on exponentially spaced :math:`\sigma` from
+    :math:`\sigma_{\max}` to :math:`\sigma_{\min}`, then denoises to :math:`\sigma = 0`.
+
+    Args:
+        cond_channels (int): Width ``D`` of the condition tokens.
+        action_dim (int): Action size ``Da``.
+        chunk (int, optional): Action steps ``T`` per chunk. (default: ``10``)
+        width (int, optional): Transformer width (paper: 512). (default: ``128``)
+        encoder_layers (int, optional): Condition encoder layers (paper: 4). (default: ``2``)
+        decoder_layers (int, optional): Action decoder layers (paper: 6). (default: ``3``)
+        heads (int, optional): Attention heads. (default: ``4``)
+        dropout (float, optional): Dropout. (default: ``0.0``)
+        sigma_data (float, optional): :math:`\sigma_d`. (default: ``0.5``)
+        sigma_min (float, optional): Smallest noise level. (default: ``0.001``)
+        sigma_max (float, optional): Largest noise level. (default: ``80``)
+        sigma_scale (float, optional): Scale of the log-logistic training noise.
+            (default: ``0.5``)
+        sampling_steps (int, optional): Sampler steps. (default: ``10``)
+
+    Shapes:
+        - **cond:** :math:`(B, S, D)`; **actions:** :math:`(B, T, D_a)`; **mask:** :math:`(B, T)`
+        - **sample output:** :math:`(B, T, D_a)` normalised actions
+    """
+
+    def __init__(
+        self,
+        cond_channels: int,
+        action_dim: int,
+        chunk: int = c.ACTION_CHUNK,
+        width: int = 128,
+        encoder_layers: int = 2,
+        decoder_layers: int = 3,
+        heads: int = 4,
+        dropout: float = 0.0,
+        sigma_data: float = 0.5,
+        sigma_min: float = 0.001,
+        sigma_max: float = 80.0,
+        sigma_scale: float = 0.5,
+        sampling_steps: int = 10,
+    ) -> None:
+        super().__init__()
+        for name, value in (
+            ("cond_channels", cond_channels),
+            ("action_dim", action_dim),
+            ("chunk", chunk),
+            ("width", width),
+            ("decoder_layers", decoder_layers),
+            ("sampling_steps", sampling_steps),
+        ):
+            if value < 1:
+                raise ValueError(f"DiffusionHead: `{name}` must be >= 1, got {value}")
+        if width % heads:
+            raise ValueError(f"DiffusionHead: `width` {width} is not divisible by heads {heads}")
+        if not 0 < sigma_min < sigma_max:
+            raise ValueError(f"need 0 < sigma_min < sigma_max, got {sigma_min}, {sigma_max}")
+        self.cond_channels = cond_channels
+        self.action_dim = action_dim
+        self.chunk = chunk
+        self.width = width
+        self.sigma_data = sigma_data
+        self.sigma_min = sigma_min
+        self.sigma_max = sigma_max
+        self.sigma_scale = sigma_scale
+        self.sampling_steps = sampling_steps
+
+        self.cond_in = nn.Linear(cond_channels, width)
+        self.cond_pos = nn.Parameter(torch.zeros(1, 64, width))
+        layer = nn.TransformerEncoderLayer(
+            width, heads, 4 * width, dropout, activation="gelu", batch_first=True, norm_first=True
+        )
+        self.encoder = (
+            nn.TransformerEncoder(layer, encoder_layers, enable_nested_tensor=False)
+            if encoder_layers > 0
+            else nn.Identity()
+        )
+        self.cond_norm = nn.LayerNorm(width)
+        self.sigma_emb = _SigmaEmbedding(width)
+        self.action_in = nn.Linear(action_dim, width)
+        self.action_pos = nn.Parameter(torch.randn(1, chunk, width) * 0.02)
+        self.decoder = nn.ModuleList(
+            _AdaLNDecoderLayer(width, heads, dropout) for _ in range(decoder_layers)
+        )
+        self.out_norm = nn.LayerNorm(width, elementwise_affine=False)
+        out_ada = nn.Linear(width, 2 * width)
+        nn.init.zeros_(out_ada.weight)
+        nn.init.zeros_(out_ada.bias)
+        self.out_ada = nn.Sequential(nn.SiLU(), out_ada)
+        self.action_out = nn.Linear(width, action_dim)
+
+    # ------------------------------------------------------------------------------------
+    def _check(self, cond: Tensor) -> None:
+        if cond.dim() != 3 or cond.size(-1) != self.cond_channels:
+            raise ValueError(
+                f"DiffusionHead: `cond` must be [B, S, {self.cond_channels}], "
+                f"got {tuple(cond.shape)}"
+            )
+        if cond.size(1) > self.cond_pos.size(1):
+            raise ValueError(f"DiffusionHead: at most {self.cond_pos.size(1)} condition tokens")
+
+    def encode(self, cond: Tensor) -> Tensor:
+        """The condition memory ``[B, S, width]`` (computed once per sample call)."""
+        self._check(cond)
+        h = self.cond_in(cond) + self.cond_pos[:, : cond.size(1)]
+        return self.cond_norm(self.encoder(h))
+
+    def network(self, a_in: Tensor, c_noise: Tensor, memory: Tensor) -> Tensor:
+        """:math:`F_\\theta(c_\\text{in} a; c_\\text{noise})` given the encoded condition."""
+        emb = self.sigma_emb(c_noise)
+        h = self.action_in(a_in) + self.action_pos
+        for layer in self.decoder:
+            h = layer(h, memory, emb)
+        shift, scale = self.out_ada(emb)[:, None].chunk(2, dim=-1)
+        return self.action_out(self.out_norm(h) * (1 + scale) + shift)
+
+    def denoise(self, a: Tensor, sigma: Tensor, memory: Tensor) -> Tensor:
+        """The preconditioned denoiser :math:`D_\\theta(a; \\sigma)` (sigma ``[B]``)."""
+        sd2 = self.sigma_data**2
+        s = sigma.view(-1, 1, 1)
+        c_skip = sd2 / (s**2 + sd2)
+        c_out = s * self.sigma_data / (s**2 + sd2).sqrt()
+        c_in = 1 / (s**2 + sd2).sqrt()
+        return c_skip * a + c_out * self.network(c_in * a, sigma.log() / 4, memory)
+
+    def loss(self, cond: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
+        if actions.shape[1:] != (self.chunk, self.action_dim):
+            raise ValueError(
+                f"DiffusionHead: actions must be [B, {self.chunk}, {self.action_dim}], "
+                f"got {tuple(actions.shape)}"
+            )
+        if mask.shape != actions.shape[:2]:
+            raise ValueError(f"DiffusionHead: mask {tuple(mask.shape)} must be [B, T]")
+        memory = self.encode(cond)
+        sigma = log_logistic_sigmas(
+            actions.size(0),
+            math.log(self.sigma_data),
+            self.sigma_scale,
+            self.sigma_min,
+            self.sigma_max,
+            device=actions.device,
+        )
+        noisy = actions + torch.randn_like(actions) * sigma.view(-1, 1, 1)
+        denoised = self.denoise(noisy, sigma, memory)
+        weight = (sigma**2 + self.sigma_data**2) / (sigma * self.sigma_data) ** 2
+        err = F.mse_loss(denoised, actions, reduction="none").mean(-1)  # [B, T]
+        m = mask.to(err.dtype)
+        per_sample = (err * m).sum(1) / m.sum(1).clamp_min(1)
+        return (weight * per_sample).mean()
+
+    @torch.no_grad()
+    def sample(self, cond: Tensor, generator: Any | None = None) -> Tensor:
+        memory = self.encode(cond)
+        b = cond.size(0)
+        sigmas = exponential_sigmas(self.sampling_steps, self.sigma_max, self.sigma_min)
+        sigmas = sigmas.to(cond.device, cond.dtype)
+        shape = (b, self.chunk, self.action_dim)
+        a = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype)
+        a = a * sigmas[0]
+        for i in range(self.sampling_steps):
+            s, s_next = sigmas[i], sigmas[i + 1]
+            d = self.denoise(a, s.expand(b), memory)
+            a = d if s_next == 0 else a + (s_next - s) * (a - d) / s
+        return a
+
+    def __repr__(self) -> str:
+        return (
+            f"{self.__class__.__name__}(cond={self.cond_channels}, action_dim={self.action_dim}, "
+            f"chunk={self.chunk}, width={self.width}, decoder_layers={len(self.decoder)}, "
+            f"sampling_steps={self.sampling_steps})"
+        )

@@ -1,0 +1,139 @@
+"""Scene-graph observation encoder: one :class:`SceneGraphEncoder` embedding per view."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch_geometric.data import Batch
+
+from sir_pyg import constants as c
+from sir_pyg.nn.scene_graph_encoder import SceneGraphEncoder
+from sir_pyg.policies.base import ObsBatch, ObservationEncoder, ObservationEncoding
+
+
+def _field(data: Batch, key: str) -> Tensor | None:
+    return data.get(key, None)
+
+
+class GraphObservationEncoder(ObservationEncoder):
+    r"""Embeds the scene graph of each view (Split-View) or one Fusion Graph with the SIR
+    module (:class:`~sir_pyg.nn.SceneGraphEncoder`: goal-conditioned node scoring,
+    sparsification, two SparseGATv2 layers, weighted mean pool), giving one condition
+    token per view:
+
+    .. math::
+        \mathbf{z}_v = \mathrm{SIR}_v(\mathcal{G}_v, \mathbf{g}), \qquad
+        \mathcal{L}_\text{aux} = \tfrac{1}{V}\sum_v \mathcal{L}^{(v)}_\text{hist}
+        + \mathcal{L}^{(v)}_\text{L1}
+
+    The node masks of every view are returned in the :class:`ObservationEncoding`, so the
+    explainer needs no recomputation.
+
+    Args:
+        in_channels (int): Node feature size.
+        goal_channels (int): Goal embedding size.
+        views (list[str]): View names in token order (``["fusion"]`` for a Fusion Graph).
+        edge_dim (int, optional): Edge feature size. (default: ``1``)
+        shared (bool, optional): One encoder for all views (``False``: one per view).
+            (default: ``True``)
+        **encoder_kwargs: :class:`SceneGraphEncoder` arguments (``variant``, ``k``,
+            ``hidden_channels``, ``out_channels``, ...).
+
+    Shapes:
+        - **input:** a ``dict`` view → ``Batch`` (or one ``Batch`` for a single view),
+          goal :math:`(B, G)`
+        - **output:** tokens :math:`(B, V, \text{out})`
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        goal_channels: int,
+        views: list[str],
+        edge_dim: int = 1,
+        shared: bool = True,
+        **encoder_kwargs: Any,
+    ) -> None:
+        super().__init__()
+        if not views:
+            raise ValueError("GraphObservationEncoder: `views` is empty")
+        self.views = list(views)
+        self.shared = shared
+
+        def make() -> SceneGraphEncoder:
+            try:
+                return SceneGraphEncoder(
+                    in_channels, goal_channels, edge_dim=edge_dim or None, **encoder_kwargs
+                )
+            except TypeError as err:
+                raise TypeError(f"graph encoder settings: {err}") from err
+
+        if shared:
+            enc = make()
+            self.encoders = nn.ModuleDict({v: enc for v in self.views})
+        else:
+            self.encoders = nn.ModuleDict({v: make() for v in self.views})
+        first = self.encoders[self.views[0]]
+        assert isinstance(first, SceneGraphEncoder)
+        self.variant = first.variant
+        self.out_channels = first.out_channels
+        self.num_tokens = len(self.views)
+        self.in_channels = in_channels
+
+    def _views(self, obs: ObsBatch) -> dict[str, Batch]:
+        if isinstance(obs, dict):
+            missing = [v for v in self.views if v not in obs]
+            if missing:
+                raise KeyError(
+                    f"the batch has views {sorted(obs)}; the graph encoder needs {missing}"
+                )
+            return {v: obs[v] for v in self.views}
+        if len(self.views) != 1:
+            raise ValueError(f"a single graph batch was given; the encoder expects {self.views}")
+        return {self.views[0]: obs}
+
+    def forward(self, obs: ObsBatch, goal: Tensor) -> ObservationEncoding:
+        graphs = self._views(obs)
+        tokens, masks, losses = [], {}, {}
+        aux = goal.new_zeros(())
+        for view, data in graphs.items():
+            x = data[c.X]
+            if x.size(-1) != self.in_channels:
+                raise ValueError(
+                    f"view {view!r}: node features have {x.size(-1)} channels, the model was "
+                    f"built for {self.in_channels} (data and model configs disagree)"
+                )
+            if self.variant == c.VARIANT_SIR and (c.RELEVANT not in data or c.K not in data):
+                raise ValueError(
+                    f"view {view!r}: variant 'sir' needs `relevant` and `k` in the scene graphs"
+                )
+            batch = data.batch if data.batch is not None else x.new_zeros(x.size(0)).long()
+            out = self.encoders[view](
+                x,
+                data[c.EDGE_INDEX],
+                batch,
+                goal,
+                edge_attr=_field(data, c.EDGE_ATTR),
+                k=_field(data, c.K),
+                relevant=_field(data, c.RELEVANT),
+            )
+            tokens.append(out.embedding)
+            masks[view] = out.node_mask
+            aux = aux + out.aux_loss / len(graphs)
+            for name, value in out.losses.items():
+                losses[f"{name}/{view}"] = value
+        return ObservationEncoding(
+            tokens=torch.stack(tokens, dim=1),
+            aux_loss=aux,
+            losses=losses,
+            node_masks=masks,
+            graphs=graphs,
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"{self.__class__.__name__}({self.in_channels}, views={self.views}, "
+            f"variant={self.variant!r}, shared={self.shared}, out={self.out_channels})"
+        )

@@ -1,0 +1,232 @@
+"""The thin LightningModule around :class:`~sir_pyg.policies.policy.Policy`."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor
+
+from sir_pyg import constants as c
+from sir_pyg.data.scene_graph_config import SceneGraphConfig
+from sir_pyg.policies.base import ObsBatch, RolloutAgent
+from sir_pyg.policies.builders import HEADS, OBSERVATIONS, build_policy
+from sir_pyg.policies.policy import Policy, reference_view
+from sir_pyg.training.schedule import warmup_step_decay
+
+
+class PolicyModule(L.LightningModule):
+    """Trains a :class:`Policy` (SIR, its sparsification ablations, the image/point-cloud
+    baselines; diffusion or BC-Transformer head) with AdamW and the authors' schedule.
+
+    Dimensions (``node_dim``, ``edge_dim``, ``goal_dim``, ``action_dim``, ``proprio_dim``)
+    and the data's ``scene_graph``/``text_encoder`` are linked from the data module by the
+    CLI; the action statistics are copied from the data module at the start of fitting
+    and saved in the state dict.
+
+    Args:
+        observation: ``graph``, ``image``, ``image_film``, ``pointcloud`` or
+            ``image_pointcloud``. (default: ``"graph"``)
+        head: ``diffusion`` or ``bc_transformer``. (default: ``"diffusion"``)
+        node_dim / edge_dim: scene-graph feature sizes (graph policies).
+        goal_dim: instruction embedding size. (default: ``384``, MiniLM)
+        action_dim: action size. (default: ``7``, OSC_POSE)
+        proprio_dim: proprioception size, 0 to not use it. (default: ``0``)
+        views: view names in token order. (default: the two agent views)
+        chunk: actions per chunk. (default: ``10``)
+        token_dim: width of the condition tokens. (default: ``128``)
+        graph: :class:`~sir_pyg.nn.SceneGraphEncoder` settings (``variant``, ``k``, ...)
+            plus ``shared`` (one encoder for all views).
+        encoder: settings of the image / point-cloud encoders.
+        head_kwargs: settings of the head (``width``, layers, ...).
+        normalization: action normalisation. (default: ``"minmax"``)
+        n_action_steps: actions executed per chunk in rollouts. (default: ``chunk``)
+        lr / weight_decay: AdamW. (default: ``1e-4`` / ``1e-3``, the authors')
+        warmup_fraction / warmup_start / decay_every_fraction / decay_factor: schedule
+            (:func:`~sir_pyg.training.schedule.warmup_step_decay`).
+        scene_graph / text_encoder: the data's observation settings (for rollouts).
+    """
+
+    def __init__(
+        self,
+        observation: str = "graph",
+        head: str = "diffusion",
+        node_dim: int = 0,
+        edge_dim: int = 0,
+        goal_dim: int = 384,
+        action_dim: int = 7,
+        proprio_dim: int = 0,
+        views: list[str] | None = None,
+        chunk: int = c.ACTION_CHUNK,
+        token_dim: int = 128,
+        graph: dict[str, Any] | None = None,
+        encoder: dict[str, Any] | None = None,
+        head_kwargs: dict[str, Any] | None = None,
+        normalization: str = "minmax",
+        n_action_steps: int | None = None,
+        lr: float = 1e-4,
+        weight_decay: float = 1e-3,
+        warmup_fraction: float = 0.05,
+        warmup_start: float = 0.1,
+        decay_every_fraction: float = 0.1,
+        decay_factor: float = 0.5,
+        scene_graph: SceneGraphConfig | None = None,
+        text_encoder: str = "minilm",
+    ) -> None:
+        super().__init__()
+        if observation not in OBSERVATIONS:
+            raise ValueError(
+                f"model.observation must be one of {OBSERVATIONS}, got {observation!r}"
+            )
+        if head not in HEADS:
+            raise ValueError(f"model.head must be one of {HEADS}, got {head!r}")
+        views = list(views) if views is not None else ["agentview_left", "agentview_right"]
+        self.save_hyperparameters()
+        self.scene_graph = scene_graph
+        self.text_encoder = text_encoder
+        self.policy: Policy = build_policy(
+            observation=observation,
+            head=head,
+            node_dim=node_dim,
+            edge_dim=edge_dim,
+            goal_dim=goal_dim,
+            action_dim=action_dim,
+            proprio_dim=proprio_dim,
+            views=views,
+            chunk=chunk,
+            token_dim=token_dim,
+            graph=graph or {},
+            encoder=encoder or {},
+            head_kwargs=head_kwargs or {},
+            normalization=normalization,
+            n_action_steps=n_action_steps,
+        )
+
+    # -- data statistics -------------------------------------------------------------------
+    def on_fit_start(self) -> None:
+        dm = getattr(self.trainer, "datamodule", None)
+        stats = getattr(dm, "action_stats", None)
+        if stats is not None and not self.policy.normalizer.fitted:
+            self.policy.normalizer.set_stats(
+                **{k: v.to(self.device) for k, v in stats.to_dict().items()}
+            )
+        if not self.policy.normalizer.fitted:
+            raise RuntimeError(
+                "no action statistics: the data module must provide `action_stats` "
+                "(DemoDataModule does after setup())"
+            )
+
+    # -- steps -------------------------------------------------------------------------------
+    def forward(self, batch: ObsBatch) -> tuple[Tensor, dict[str, Any]]:
+        return self.policy(batch)
+
+    def _step(self, batch: ObsBatch, stage: str) -> Tensor:
+        loss, info = self.policy(batch)
+        n = int(reference_view(batch).num_graphs)
+        if not torch.isfinite(loss):
+            ckpt = getattr(self.trainer.checkpoint_callback, "last_model_path", "") or "none yet"
+            raise FloatingPointError(
+                f"non-finite {stage} loss {loss.item()} at epoch {self.current_epoch}, step "
+                f"{self.global_step} (action {info['loss/action'].item():.4g}, aux "
+                f"{info['loss/aux'].item():.4g}); stopping. Last good checkpoint: {ckpt}. "
+                "Lower model.lr or check the data for NaN/inf."
+            )
+        self.log(f"{stage}/loss", loss, prog_bar=True, batch_size=n, sync_dist=stage != "train")
+        for key, value in info.items():
+            if key.startswith("loss/"):
+                self.log(f"{stage}/{key}", value, batch_size=n, sync_dist=stage != "train")
+        enc = info["encoding"]
+        for view, mask in enc.node_masks.items():
+            kept = mask.mask.float()
+            self.log(f"{stage}/kept_nodes/{view}", kept.sum() / n, batch_size=n)
+            graphs = enc.graphs[view]
+            if c.RELEVANT in graphs:
+                rel = graphs[c.RELEVANT].bool()
+                frac = (mask.mask & rel).sum() / rel.sum().clamp_min(1)
+                self.log(f"{stage}/relevant_kept/{view}", frac.float(), batch_size=n)
+        return loss
+
+    def training_step(self, batch: ObsBatch, batch_idx: int) -> Tensor:
+        return self._step(batch, "train")
+
+    def validation_step(self, batch: ObsBatch, batch_idx: int) -> Tensor:
+        return self._step(batch, "val")
+
+    def test_step(self, batch: ObsBatch, batch_idx: int) -> Tensor:
+        return self._step(batch, "test")
+
+    def predict_step(self, batch: ObsBatch, batch_idx: int) -> Tensor:
+        return self.policy.predict_action_chunk(batch)
+
+    # -- optimisation ----------------------------------------------------------------------
+    def configure_optimizers(self) -> Any:
+        hp: Any = self.hparams
+        opt = torch.optim.AdamW(self.parameters(), lr=hp.lr, weight_decay=hp.weight_decay)
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        fn = functools.partial(
+            warmup_step_decay,
+            total_steps=total,
+            warmup_fraction=hp.warmup_fraction,
+            warmup_start=hp.warmup_start,
+            decay_every_fraction=hp.decay_every_fraction,
+            decay_factor=hp.decay_factor,
+        )
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, fn)
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    # -- rollouts --------------------------------------------------------------------------
+    def agent_factory(self) -> Callable[[], RolloutAgent]:
+        """A picklable zero-argument callable building a rollout agent with the current
+        weights (for the rollout runner's worker processes)."""
+        state = {k: v.detach().cpu().clone() for k, v in self.state_dict().items()}
+        return AgentFactory(dict(self.hparams), state)
+
+
+class AgentFactory:
+    """Rebuilds a :class:`PolicyModule` from its hyperparameters and weights, and wraps its
+    policy in a :class:`~sir_pyg.policies.agent.PolicyAgent` (picklable)."""
+
+    def __init__(
+        self, hparams: dict[str, Any], state_dict: dict[str, Tensor], seed: int = 0
+    ) -> None:
+        if hparams.get("scene_graph") is None:
+            raise ValueError(
+                "the model has no `scene_graph` settings (link data.scene_graph to "
+                "model.scene_graph): it cannot turn observations into its inputs"
+            )
+        self.hparams = hparams
+        self.state_dict = state_dict
+        self.seed = seed
+
+    def module(self) -> PolicyModule:
+        hp = dict(self.hparams)
+        sg = hp.get("scene_graph")
+        if isinstance(sg, dict):
+            hp["scene_graph"] = SceneGraphConfig(**_tuples(sg))
+        module = PolicyModule(**hp)
+        module.load_state_dict(self.state_dict)
+        return module.eval()
+
+    def __call__(self) -> RolloutAgent:
+        from sir_pyg.policies.agent import PolicyAgent
+
+        module = self.module()
+        assert module.scene_graph is not None
+        return PolicyAgent(module.policy, module.scene_graph, module.text_encoder, seed=self.seed)
+
+
+def _tuples(d: dict[str, Any]) -> dict[str, Any]:
+    fields = {f.name for f in dataclasses.fields(SceneGraphConfig)}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields}
+
+
+def load_agent(checkpoint: str, seed: int = 0) -> RolloutAgent:
+    """A rollout agent from a Lightning checkpoint of :class:`PolicyModule`."""
+    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    if "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
+        raise ValueError(f"{checkpoint}: not a PolicyModule checkpoint (no hyper_parameters)")
+    return AgentFactory(ckpt["hyper_parameters"], ckpt["state_dict"], seed=seed)()
