@@ -811,7 +811,13 @@ def resolve_horizons(tasks: Sequence[str], horizons: Mapping[str, int] | None) -
     return out
 
 
-def _resolve_seeds(episodes: int, seeds: Sequence[int] | None) -> list[int]:
+def resolve_seeds(episodes: int, seeds: Sequence[int] | None) -> list[int]:
+    """The evaluation seeds: ``range(episodes)`` or ``seeds`` checked.
+
+    Raises:
+        ValueError: ``episodes < 1``, a count mismatch, repeated seeds, or a seed outside
+            ``[0, MAX_EVAL_SEED)`` (collection seeds start at ``MAX_EVAL_SEED``).
+    """
     if isinstance(episodes, bool) or not isinstance(episodes, int | np.integer) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
     out = list(range(episodes)) if seeds is None else list(seeds)
@@ -831,7 +837,12 @@ def _resolve_seeds(episodes: int, seeds: Sequence[int] | None) -> list[int]:
     return [int(s) for s in out]
 
 
-def _resolve_distractors(distractors: int | Sequence[int]) -> list[int]:
+def resolve_distractors(distractors: int | Sequence[int]) -> list[int]:
+    """Distractor counts as a list without repeats.
+
+    Raises:
+        ValueError: no count, or a count outside ``0..len(DISTRACTOR_OBJECTS)``.
+    """
     counts = [distractors] if isinstance(distractors, int | np.integer) else list(distractors)
     if not counts:
         raise ValueError("distractors: give at least one count")
@@ -843,7 +854,12 @@ def _resolve_distractors(distractors: int | Sequence[int]) -> list[int]:
     return list(dict.fromkeys(int(d) for d in counts))
 
 
-def _resolve_tasks(tasks: str | Sequence[str]) -> list[str]:
+def resolve_tasks(tasks: str | Sequence[str]) -> list[str]:
+    """Task ids in order without repeats (``"all"`` → every task).
+
+    Raises:
+        ValueError: no task, or an unknown id (listing the choices).
+    """
     names = [tasks] if isinstance(tasks, str) else list(tasks)
     if not names:
         raise ValueError("tasks: give at least one task id")
@@ -924,9 +940,9 @@ def run(
         TypeError: ``agent_factory`` is not callable or not picklable (with workers).
         RuntimeError: a worker could not start the agent or the environment.
     """
-    names = _resolve_tasks(tasks)
-    seed_list = _resolve_seeds(episodes, seeds)
-    counts = _resolve_distractors(distractors)
+    names = resolve_tasks(tasks)
+    seed_list = resolve_seeds(episodes, seeds)
+    counts = resolve_distractors(distractors)
     horizon_of = resolve_horizons(names, horizons)
     if isinstance(workers, bool) or not isinstance(workers, int | np.integer) or workers < 1:
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")

@@ -1,0 +1,228 @@
+"""Closed-loop rollout evaluation during ``lightning fit`` and in ``lightning test``.
+
+:class:`RolloutEvaluation` runs :func:`sir_pyg.eval.runner.run` with the module's current
+weights (``pl_module.agent_factory()``) at the end of every ``every_n_epochs``-th validation
+epoch and at the end of testing, writes the records to ``<out_dir>/epoch_<NNNN>.jsonl`` or
+``<out_dir>/test.jsonl`` and logs ``rollout/success``, ``rollout/success/<task>`` and, with
+several distractor counts, ``rollout/success/distractors_<n>``. On the other validation
+epochs it logs the last values (``0.0`` before the first evaluation), so a
+``ModelCheckpoint(monitor="rollout/success")`` always finds its metric.
+
+Under DDP (``trainer.world_size > 1``) rank ``r`` runs the seeds ``seeds[r::world_size]``
+of every task (resumable shard ``<file>.rank<r>``), the records are gathered with
+``torch.distributed.all_gather_object`` and rank 0 writes the JSONL file; every rank logs
+the same gathered values.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+
+from sir_pyg.constants import METRIC_ROLLOUT_SUCCESS, REC_EPISODE_ID
+from sir_pyg.envs.make_env import DEFAULT_CAMERAS
+from sir_pyg.eval.runner import (
+    RolloutResults,
+    episode_id,
+    resolve_distractors,
+    resolve_horizons,
+    resolve_seeds,
+    resolve_tasks,
+    run,
+    write_jsonl,
+)
+
+
+def gather_objects(trainer: pl.Trainer, obj: Any) -> list[Any]:
+    """``obj`` of every rank, in rank order (``[obj]`` without distributed training)."""
+    if trainer.world_size <= 1:
+        return [obj]
+    import torch.distributed as dist
+
+    if not (dist.is_available() and dist.is_initialized()):
+        raise RuntimeError(
+            f"trainer.world_size={trainer.world_size} but torch.distributed is not initialised:"
+            " cannot gather the rollout records of the other ranks"
+        )
+    out: list[Any] = [None] * trainer.world_size
+    dist.all_gather_object(out, obj)
+    return out
+
+
+class RolloutEvaluation(pl.Callback):
+    """Evaluate the policy by rollouts every ``every_n_epochs`` epochs and in testing.
+
+    Args:
+        tasks: task ids (``"all"`` for every task).
+        episodes: episodes per task and distractor count. (default: ``10``)
+        every_n_epochs: evaluate after validation epochs ``n-1, 2n-1, ...``. (default: ``1``)
+        distractors: distractor count or counts. (default: ``0``)
+        workers: rollout worker processes per rank; ``1`` runs in the trainer's process.
+            (default: ``1``)
+        out_dir: folder of the result files. (default: ``"rollouts"``)
+        seeds: evaluation seeds (``episodes`` of them, < 1_000_000).
+            (default: ``range(episodes)``)
+        image_size: square image side of the observations. (default: ``128``)
+        cameras: cameras of the observations. (default: the two fixed views)
+        horizons: control steps by task id or family (over the runner's defaults).
+        model: model name in the records. (default: the module's class name)
+        train_seed: training seed recorded. (default: ``None``)
+        save_frames: save a PNG of the first camera at every plan. (default: ``False``)
+        progress: show the runner's progress bar on rank 0. (default: ``True``)
+        on_test: also evaluate in ``on_test_epoch_end``. (default: ``True``)
+    """
+
+    def __init__(
+        self,
+        tasks: str | Sequence[str],
+        episodes: int = 10,
+        every_n_epochs: int = 1,
+        distractors: int | Sequence[int] = 0,
+        workers: int = 1,
+        out_dir: str | os.PathLike[str] = "rollouts",
+        seeds: Sequence[int] | None = None,
+        image_size: int = 128,
+        cameras: Sequence[str] = DEFAULT_CAMERAS,
+        horizons: Mapping[str, int] | None = None,
+        model: str | None = None,
+        train_seed: int | None = None,
+        save_frames: bool = False,
+        progress: bool = True,
+        on_test: bool = True,
+    ) -> None:
+        super().__init__()
+        if isinstance(every_n_epochs, bool) or not isinstance(every_n_epochs, int):
+            raise ValueError(f"every_n_epochs must be an integer >= 1, got {every_n_epochs!r}")
+        if every_n_epochs < 1:
+            raise ValueError(f"every_n_epochs must be an integer >= 1, got {every_n_epochs!r}")
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+        self.tasks = resolve_tasks(tasks)
+        self.seeds = resolve_seeds(episodes, seeds)
+        self.distractors = resolve_distractors(distractors)
+        self.horizons = resolve_horizons(self.tasks, horizons)
+        self.episodes = int(episodes)
+        self.every_n_epochs = every_n_epochs
+        self.workers = workers
+        self.out_dir = Path(out_dir)
+        self.image_size = int(image_size)
+        self.cameras = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+        self.model = model
+        self.train_seed = train_seed
+        self.save_frames = bool(save_frames)
+        self.progress = bool(progress)
+        self.on_test = bool(on_test)
+        self.last: dict[str, float] = self._placeholder()
+        self.last_results: RolloutResults | None = None
+
+    # -- metrics -----------------------------------------------------------------------------
+    def _metric_names(self) -> list[str]:
+        names = [METRIC_ROLLOUT_SUCCESS, *(f"{METRIC_ROLLOUT_SUCCESS}/{t}" for t in self.tasks)]
+        if len(self.distractors) > 1:
+            names += [f"{METRIC_ROLLOUT_SUCCESS}/distractors_{d}" for d in self.distractors]
+        return names
+
+    def _placeholder(self) -> dict[str, float]:
+        return dict.fromkeys(self._metric_names(), 0.0)
+
+    def metrics(self, results: RolloutResults) -> dict[str, float]:
+        """Success rates of ``results`` under the logged names."""
+        out = {METRIC_ROLLOUT_SUCCESS: results.success_rate()}
+        for t in self.tasks:
+            out[f"{METRIC_ROLLOUT_SUCCESS}/{t}"] = results.success_rate(task=t)
+        if len(self.distractors) > 1:
+            for d in self.distractors:
+                out[f"{METRIC_ROLLOUT_SUCCESS}/distractors_{d}"] = results.success_rate(
+                    distractors=d
+                )
+        return out
+
+    def _log(self, pl_module: pl.LightningModule, values: Mapping[str, float]) -> None:
+        for name, value in values.items():
+            pl_module.log(name, float(value), sync_dist=True)
+
+    # -- hooks -------------------------------------------------------------------------------
+    def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if trainer.sanity_checking:
+            return
+        epoch = trainer.current_epoch
+        if (epoch + 1) % self.every_n_epochs == 0:
+            self.evaluate(trainer, pl_module, self.out_dir / f"epoch_{epoch:04d}.jsonl")
+        self._log(pl_module, self.last)
+
+    def on_test_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not self.on_test:
+            return
+        self.evaluate(trainer, pl_module, self.out_dir / "test.jsonl")
+        self._log(pl_module, self.last)
+
+    # -- evaluation --------------------------------------------------------------------------
+    def evaluate(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, out: Path
+    ) -> RolloutResults:
+        """Run this rank's share of the episodes, gather all ranks', write ``out`` (rank 0).
+
+        Sets :attr:`last` (the metrics) and :attr:`last_results` (every rank's records).
+
+        Raises:
+            AttributeError: the module has no ``agent_factory()``.
+        """
+        make = getattr(pl_module, "agent_factory", None)
+        if not callable(make):
+            raise AttributeError(
+                f"{type(pl_module).__name__} has no agent_factory(): RolloutEvaluation needs "
+                "a LightningModule providing a picklable Callable[[], RolloutAgent]"
+            )
+        world, rank = max(1, int(trainer.world_size)), int(trainer.global_rank)
+        mine = self.seeds[rank::world]
+        model = self.model if self.model is not None else type(pl_module).__name__
+        records: list[dict[str, Any]] = []
+        if mine:
+            shard = out if world == 1 else out.with_name(f"{out.name}.rank{rank}")
+            results = run(
+                make(),
+                self.tasks,
+                len(mine),
+                seeds=mine,
+                distractors=self.distractors,
+                workers=self.workers,
+                out=shard,
+                cameras=self.cameras,
+                image_size=self.image_size,
+                horizons=self.horizons,
+                progress=self.progress and rank == 0,
+                model=model,
+                train_seed=self.train_seed,
+                save_frames=self.save_frames,
+            )
+            records = results.records
+        gathered = [r for part in gather_objects(trainer, records) for r in part]
+        order = {
+            episode_id(model, self.train_seed, t, s, d): i
+            for i, (t, d, s) in enumerate(
+                (t, d, s) for t in self.tasks for d in self.distractors for s in self.seeds
+            )
+        }
+        gathered.sort(key=lambda r: order.get(r[REC_EPISODE_ID], len(order)))
+        if world > 1 and rank == 0:
+            write_jsonl(out, gathered)
+        self.last_results = RolloutResults(gathered, out)
+        self.last = self.metrics(self.last_results)
+        return self.last_results
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"last": dict(self.last)}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.last = {**self._placeholder(), **state_dict.get("last", {})}
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(tasks={self.tasks}, episodes={self.episodes}, "
+            f"every_n_epochs={self.every_n_epochs}, distractors={self.distractors}, "
+            f"workers={self.workers}, out_dir={str(self.out_dir)!r})"
+        )

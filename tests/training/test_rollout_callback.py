@@ -1,0 +1,181 @@
+"""RolloutEvaluation: when it runs, what it logs and writes, and how it splits across ranks."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import pytest
+
+pytest.importorskip("robosuite")
+
+import lightning.pytorch as pl
+import torch
+from torch.utils.data import DataLoader, TensorDataset
+
+from sir_pyg.constants import METRIC_ROLLOUT_SUCCESS, REC_EPISODE_ID
+from sir_pyg.eval.runner import read_jsonl
+from sir_pyg.training import rollout_callback
+from sir_pyg.training.rollout_callback import RolloutEvaluation
+
+sys.path.insert(0, str(Path(__file__).parents[1] / "eval"))
+from test_runner_agents import ZeroAgent
+
+TASK = "lift_red_cube"
+KW: dict[str, Any] = {"image_size": 32, "horizons": {TASK: 60}, "progress": False}
+
+
+class TinyModule(pl.LightningModule):
+    """A linear regressor that provides agent_factory() (a zero-action agent)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.layer = torch.nn.Linear(2, 1)
+        self.factories = 0
+
+    def training_step(self, batch: Any, batch_idx: int) -> torch.Tensor:
+        x, y = batch
+        return torch.nn.functional.mse_loss(self.layer(x), y)
+
+    def validation_step(self, batch: Any, batch_idx: int) -> None:
+        x, y = batch
+        self.log("val_loss", torch.nn.functional.mse_loss(self.layer(x), y))
+
+    def test_step(self, batch: Any, batch_idx: int) -> None:
+        self.validation_step(batch, batch_idx)
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+    def agent_factory(self) -> type[ZeroAgent]:
+        self.factories += 1
+        return ZeroAgent
+
+
+def loader() -> DataLoader:
+    g = torch.Generator().manual_seed(0)
+    return DataLoader(
+        TensorDataset(torch.randn(8, 2, generator=g), torch.randn(8, 1)), batch_size=4
+    )
+
+
+class LoggedValues(pl.Callback):
+    """Records rollout/success after every validation epoch (what a checkpoint monitor sees)."""
+
+    def __init__(self) -> None:
+        self.values: list[float] = []
+
+    def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not trainer.sanity_checking:
+            self.values.append(float(trainer.callback_metrics[METRIC_ROLLOUT_SUCCESS]))
+
+
+def test_fit_every_n_epochs_with_placeholders_and_test(tmp_path: Path) -> None:
+    cb = RolloutEvaluation([TASK], episodes=2, every_n_epochs=2, out_dir=tmp_path / "ro", **KW)
+    seen = LoggedValues()
+    ckpt = pl.callbacks.ModelCheckpoint(
+        dirpath=tmp_path / "ckpt", monitor=METRIC_ROLLOUT_SUCCESS, mode="max"
+    )
+    trainer = pl.Trainer(
+        max_epochs=3,
+        callbacks=[cb, seen, ckpt],
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=1,
+        default_root_dir=tmp_path,
+        accelerator="cpu",
+    )
+    module = TinyModule()
+    trainer.fit(module, loader(), loader())
+    # epochs 0, 1, 2: the rollout ran after epoch 1 only (not in the sanity check)
+    assert module.factories == 1
+    assert sorted(p.name for p in (tmp_path / "ro").iterdir()) == ["epoch_0001.jsonl"]
+    records, _ = read_jsonl(tmp_path / "ro" / "epoch_0001.jsonl")
+    assert [r["seed"] for r in records] == [0, 1] and {r["model"] for r in records} == {
+        "TinyModule"
+    }
+    assert seen.values == [0.0, 0.0, 0.0]  # placeholder, result (zero actions fail), last value
+    assert f"{METRIC_ROLLOUT_SUCCESS}/{TASK}" in trainer.callback_metrics
+    assert ckpt.best_model_path  # the monitor found its metric every epoch
+    trainer.test(module, loader(), verbose=False)
+    assert module.factories == 2 and (tmp_path / "ro" / "test.jsonl").is_file()
+    assert trainer.callback_metrics[METRIC_ROLLOUT_SUCCESS].item() == 0.0
+
+
+def test_last_value_is_logged_on_skipped_epochs() -> None:
+    cb = RolloutEvaluation([TASK], episodes=1, every_n_epochs=3, **KW)
+    logged: list[tuple[str, float, bool]] = []
+    module = SimpleNamespace(log=lambda n, v, sync_dist: logged.append((n, v, sync_dist)))
+    trainer = SimpleNamespace(sanity_checking=False, current_epoch=0)
+    cb.last = {METRIC_ROLLOUT_SUCCESS: 0.75, f"{METRIC_ROLLOUT_SUCCESS}/{TASK}": 0.5}
+    cb.on_validation_epoch_end(trainer, module)  # type: ignore[arg-type]
+    assert logged == [
+        (METRIC_ROLLOUT_SUCCESS, 0.75, True),
+        (f"{METRIC_ROLLOUT_SUCCESS}/{TASK}", 0.5, True),
+    ]
+    logged.clear()
+    trainer.sanity_checking = True
+    cb.on_validation_epoch_end(trainer, module)  # type: ignore[arg-type]
+    assert logged == []
+    fresh = RolloutEvaluation([TASK, "lift_green_cube"], episodes=1, distractors=[0, 2], **KW)
+    assert fresh.last == {
+        METRIC_ROLLOUT_SUCCESS: 0.0,
+        f"{METRIC_ROLLOUT_SUCCESS}/{TASK}": 0.0,
+        f"{METRIC_ROLLOUT_SUCCESS}/lift_green_cube": 0.0,
+        f"{METRIC_ROLLOUT_SUCCESS}/distractors_0": 0.0,
+        f"{METRIC_ROLLOUT_SUCCESS}/distractors_2": 0.0,
+    }
+    fresh.load_state_dict({"last": {METRIC_ROLLOUT_SUCCESS: 0.25}})
+    assert fresh.last[METRIC_ROLLOUT_SUCCESS] == 0.25 and len(fresh.last) == 5
+
+
+def test_ddp_splits_seeds_across_ranks_and_rank0_writes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two ranks simulated one after the other; the gather hands rank 0 both shares."""
+    shares: dict[int, list[dict[str, Any]]] = {}
+
+    def fake_gather(trainer: Any, obj: Any) -> list[Any]:
+        shares[trainer.global_rank] = obj
+        return [shares.get(r, []) for r in range(trainer.world_size)]
+
+    monkeypatch.setattr(rollout_callback, "gather_objects", fake_gather)
+    out = tmp_path / "ro"
+    cb = {r: RolloutEvaluation([TASK], episodes=3, out_dir=out, model="m", **KW) for r in (1, 0)}
+    for rank in (1, 0):
+        trainer = SimpleNamespace(world_size=2, global_rank=rank)
+        cb[rank].evaluate(trainer, TinyModule(), out / "epoch_0000.jsonl")  # type: ignore[arg-type]
+    assert [r["seed"] for r in shares[0]] == [0, 2] and [r["seed"] for r in shares[1]] == [1]
+    # only rank 0 writes the merged file, in seed order; each rank keeps a resumable shard
+    merged, _ = read_jsonl(out / "epoch_0000.jsonl")
+    assert [r["seed"] for r in merged] == [0, 1, 2]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "epoch_0000.jsonl",
+        "epoch_0000.jsonl.rank0",
+        "epoch_0000.jsonl.rank1",
+    ]
+    assert [json.loads(x)[REC_EPISODE_ID] for x in (out / "epoch_0000.jsonl.rank1").open()] == [
+        f"m|None|{TASK}|1|0"
+    ]
+    assert cb[0].last[METRIC_ROLLOUT_SUCCESS] == 0.0 and len(cb[0].last_results or []) == 3
+
+
+def test_gather_without_distributed_and_bad_arguments() -> None:
+    single = SimpleNamespace(world_size=1)
+    assert rollout_callback.gather_objects(single, [1]) == [[1]]  # type: ignore[arg-type]
+    with pytest.raises(RuntimeError, match=r"torch\.distributed is not initialised"):
+        rollout_callback.gather_objects(SimpleNamespace(world_size=2), [])  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="every_n_epochs must be an integer >= 1"):
+        RolloutEvaluation([TASK], every_n_epochs=0)
+    with pytest.raises(ValueError, match="seed 2000000 is outside"):
+        RolloutEvaluation([TASK], episodes=1, seeds=[2_000_000])
+    with pytest.raises(ValueError, match="unknown task 'nope'"):
+        RolloutEvaluation(["nope"])
+    cb = RolloutEvaluation([TASK], episodes=1, **KW)
+    with pytest.raises(AttributeError, match="has no agent_factory"):
+        cb.evaluate(SimpleNamespace(world_size=1, global_rank=0), object(), Path("x.jsonl"))  # type: ignore[arg-type]
+    assert "RolloutEvaluation(tasks=['lift_red_cube']" in repr(cb)
