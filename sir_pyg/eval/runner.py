@@ -408,13 +408,20 @@ def _check_agent(agent: Any) -> None:
 
 
 def _worker_main(conn: mpc.Connection, factory: bytes, cfg: _Config, threads: int) -> None:
-    """Body of a spawned worker: make the agent, then run the jobs sent to it."""
+    """Body of a spawned worker: make the agent, then run the jobs sent to it.
+
+    Unless ``OMP_NUM_THREADS`` is set, the worker's math libraries (and torch, if the agent
+    imports it) get ``threads`` = cores / workers threads, so workers do not oversubscribe.
+    """
+    user_threads = "OMP_NUM_THREADS" in os.environ
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
     try:
         ensure_gl_backend()
         agent = pickle.loads(factory)()
         _check_agent(agent)
+        if "torch" in sys.modules and not user_threads:
+            sys.modules["torch"].set_num_threads(threads)
         pool = EnvPool(cfg.cameras, cfg.image_size)
     except BaseException:  # reported to the parent, which raises
         conn.send(("fatal", "agent/worker start-up failed:\n" + traceback.format_exc()))
@@ -483,14 +490,14 @@ class _WorkerPool:
         w.proc.join(timeout=5)
         self.workers[self.workers.index(w)] = self._start()
 
-    def close(self) -> None:
+    def close(self, graceful: bool = True) -> None:
+        """Stop every worker: idle ones are asked to exit; ``graceful=False`` (an error or
+        interrupt in the parent) terminates them at once."""
         for w in self.workers:
-            try:
-                if w.proc.is_alive() and w.ready and w.job is None:
+            if graceful and w.proc.is_alive() and w.ready and w.job is None:
+                with contextlib.suppress(OSError):
                     w.conn.send(None)
-            except OSError:
-                pass
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + (10 if graceful else 0)
         for w in self.workers:
             w.proc.join(timeout=max(0.0, deadline - time.monotonic()))
             if w.proc.is_alive():
@@ -579,8 +586,10 @@ def _run_processes(
                     pool.restart(w)
                 else:
                     pool.workers.remove(w)
-    finally:
-        pool.close()
+    except BaseException:  # an error, Ctrl-C or an abandoned generator: stop at once
+        pool.close(graceful=False)
+        raise
+    pool.close()
 
 
 def _run_local(
@@ -917,7 +926,8 @@ def run(
         distractors: distractor count, or a list of counts (each a separate set of
             episodes). (default: ``0``)
         workers: worker processes (``spawn``); ``1`` runs in this process. (default: ``1``)
-        out: JSONL results file, appended to and resumed from. (default: ``None``, memory)
+        out: JSONL results file, appended to and resumed from: episode ids already in it
+            are skipped (their settings are not compared). (default: ``None``, memory)
         cameras: cameras of the agent's observations. (default: the two fixed views)
         image_size: square image side. (default: ``128``)
         horizons: control steps per episode by task id or family, over
