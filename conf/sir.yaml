@@ -17,15 +17,10 @@ trainer:
   log_every_n_steps: 20
   gradient_clip_val: 1.0
   default_root_dir: runs/sir
-  logger:
-    class_path: lightning.pytorch.loggers.TensorBoardLogger
-    init_args:
-      save_dir: runs/sir
-      name: tensorboard
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
-        dirpath: runs/sir/checkpoints
+        dirpath: null  # -> <default_root_dir>/checkpoints (sir_pyg.cli)
         filename: "epoch{epoch:03d}-val{val/loss:.4f}"
         auto_insert_metric_name: false
         monitor: val/loss
@@ -41,13 +36,15 @@ trainer:
         every_n_epochs: 2
     - class_path: sir_pyg.training.RolloutEvaluation
       init_args:
-        tasks: [lift]
+        tasks: [lift_blue_cylinder, lift_green_cube, lift_orange_ball, lift_red_cube,
+                lift_yellow_cylinder]
         episodes: 6
-        every_n_epochs: 0
-        at_fit_end: true
+        every_n_epochs: 12  # = max_epochs: one final evaluation
         compare_untrained: true
         workers: 2
-        out_dir: runs/sir/rollouts
+        out_dir: rollouts  # -> <default_root_dir>/rollouts (sir_pyg.cli)
+        model: null  # the module's model_name (sir, topk, image, ...)
+        train_seed: 0
 model:
   class_path: sir_pyg.training.PolicyModule
   init_args:

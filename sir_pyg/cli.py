@@ -44,6 +44,28 @@ class SirCLI(LightningCLI):
 
     link_policy: bool = False
 
+    def before_instantiate_classes(self) -> None:
+        """Run folders follow ``trainer.default_root_dir``: a ``ModelCheckpoint`` without
+        ``dirpath`` writes to ``<root>/checkpoints`` (so ``--ckpt_path last`` finds the last
+        checkpoint of a killed run) and a ``RolloutEvaluation`` with a relative
+        ``out_dir`` writes under ``<root>``; variant configs then only set the root."""
+        cfg = self.config[self.subcommand] if self.subcommand else self.config
+        trainer = cfg.get("trainer")
+        if trainer is None:
+            return
+        root = trainer.get("default_root_dir") or "."
+        for cb in trainer.get("callbacks") or []:
+            path = str(cb.get("class_path", "")) if hasattr(cb, "get") else ""
+            args = cb.get("init_args") if hasattr(cb, "get") else None
+            if args is None:
+                continue
+            if path.endswith("ModelCheckpoint") and args.get("dirpath") is None:
+                args["dirpath"] = str(Path(root) / "checkpoints")
+            if path.endswith("RolloutEvaluation"):
+                out = args.get("out_dir")
+                if out is not None and not Path(str(out)).is_absolute():
+                    args["out_dir"] = str(Path(root) / str(out))
+
     def add_arguments_to_parser(self, parser: Any) -> None:
         if self.link_policy:
             for source, target in POLICY_LINKS:

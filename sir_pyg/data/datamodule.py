@@ -208,11 +208,11 @@ class DemoDataModule(L.LightningDataModule):
                 "`python -m sir_pyg.envs.collect --out ...` or set data.collect"
             )
         sg = self.scene_graph
-        for kind, path, dim in (
-            ("crops", sg.crop_encoder, sg.crop_dim),
-            ("points", sg.point_encoder, sg.point_dim),
+        for kind, key, path, dim in (
+            ("crops", "crop_encoder", sg.crop_encoder, sg.crop_dim),
+            ("points", "point_encoder", sg.point_encoder, sg.point_dim),
         ):
-            if path is None or Path(path).is_file():
+            if path is None or not sg.uses(key) or Path(path).is_file():
                 continue
             if self.pretrain is None:
                 raise FileNotFoundError(
@@ -282,7 +282,10 @@ class DemoDataModule(L.LightningDataModule):
 
     @property
     def views(self) -> list[str]:
-        return ["fusion"] if self.scene_graph.views == "fusion" else list(self.scene_graph.cameras)
+        sg = self.scene_graph
+        if sg.representation != "graph":
+            return list(sg.cameras)
+        return ["fusion"] if sg.views == "fusion" else list(sg.cameras)
 
     @property
     def goal_dim(self) -> int:
@@ -303,8 +306,15 @@ class DemoDataModule(L.LightningDataModule):
         """0 unless ``proprio``; then from the demo file, else the embedded suite's size."""
         if not self.proprio:
             return 0
+        if not self.data_path.is_file():
+            return SUITE_PROPRIO_DIM
         shape = self._file_shape(f"{c.HDF5_OBS}/{c.OBS_PROPRIO}")
-        return shape[-1] if shape else SUITE_PROPRIO_DIM
+        if shape is None:
+            raise ValueError(
+                f"data.proprio is true but {self.data_path} has no "
+                f"'{c.HDF5_OBS}/{c.OBS_PROPRIO}' in its first demo"
+            )
+        return shape[-1]
 
     def _file_shape(self, key: str) -> tuple[int, ...] | None:
         if not self.data_path.is_file():

@@ -7,10 +7,12 @@ import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from torch_geometric.transforms import Compose
+from torch_geometric.transforms import BaseTransform, Compose
 
 from sir_pyg.data.transforms import edge_feature_dim, node_feature_dim, scene_graph_transform
 from sir_pyg.data.vocabulary import LabelVocabulary
+
+REPRESENTATIONS = ("graph", "image", "pointcloud", "image_pointcloud")
 
 
 @dataclass(frozen=True)
@@ -31,6 +33,11 @@ class SceneGraphConfig:
         min_pixels: minimum cleaned mask size.
         opening: opening kernel side.
         num_points: points sampled per object.
+        representation: ``graph`` (scene graphs, the default) or the baselines' raw
+            observations ``image`` (``image [1, V, 3, H, W]``), ``pointcloud``
+            (``points [1, P, 6]``) or ``image_pointcloud`` (both).
+        cloud_points: points of the baselines' scene point cloud.
+        workspace_bounds: ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]`` crop of that cloud.
     """
 
     modalities: tuple[str, ...] = ("label", "box")
@@ -46,6 +53,24 @@ class SceneGraphConfig:
     min_pixels: int = 10
     opening: int = 3
     num_points: int = 256
+    representation: str = "graph"
+    cloud_points: int = 1024
+    workspace_bounds: tuple[tuple[float, float, float], ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.representation not in REPRESENTATIONS:
+            raise ValueError(
+                f"scene_graph.representation must be one of {REPRESENTATIONS}, "
+                f"got {self.representation!r}"
+            )
+        if self.views not in ("split", "fusion"):
+            raise ValueError(f"scene_graph.views must be 'split' or 'fusion', got {self.views!r}")
+
+    @property
+    def single(self) -> bool:
+        """Whether a sample is one ``Data`` (Fusion Graph, baselines) rather than a dict of
+        per-view graphs."""
+        return self.views == "fusion" or self.representation != "graph"
 
     def vocabulary(self) -> LabelVocabulary | None:
         if not self.labels:
@@ -54,6 +79,8 @@ class SceneGraphConfig:
 
     def build_transform(self) -> Compose:
         """The transform chain (loads encoder checkpoints)."""
+        if self.representation != "graph":
+            return Compose([self._raw_transform()])
         return scene_graph_transform(
             self.modalities,
             vocabulary=self.vocabulary(),
@@ -66,8 +93,33 @@ class SceneGraphConfig:
             num_points=self.num_points,
         )
 
+    def uses(self, encoder: str) -> bool:
+        """Whether ``crop_encoder`` / ``point_encoder`` is used by these settings."""
+        modality = {"crop_encoder": "crop", "point_encoder": "points"}[encoder]
+        return self.representation == "graph" and modality in self.modalities
+
+    def _raw_transform(self) -> BaseTransform:
+        from sir_pyg.data.transforms.image_observation import ImageObservation
+        from sir_pyg.data.transforms.merge_observations import MergeObservations
+        from sir_pyg.data.transforms.point_cloud_observation import PointCloudObservation
+
+        cams = list(self.cameras)
+        image = ImageObservation(cams)
+        cloud = PointCloudObservation(
+            cams,
+            num_points=self.cloud_points,
+            bounds=self.workspace_bounds,
+        )
+        if self.representation == "image":
+            return image
+        if self.representation == "pointcloud":
+            return cloud
+        return MergeObservations([image, cloud])
+
     @property
     def node_dim(self) -> int:
+        if self.representation != "graph":
+            return 0
         return node_feature_dim(
             self.modalities,
             num_labels=len(self.labels),
@@ -79,6 +131,8 @@ class SceneGraphConfig:
 
     @property
     def edge_dim(self) -> int:
+        if self.representation != "graph":
+            return 0
         return edge_feature_dim(self.modalities, len(self.cameras), self.views == "fusion")
 
     def digest(self) -> str:
@@ -86,7 +140,7 @@ class SceneGraphConfig:
         payload = asdict(self)
         for key in ("crop_encoder", "point_encoder"):
             path = payload[key]
-            if path is not None:
+            if path is not None and self.uses(key):
                 payload[key + "_sha256"] = _file_sha256(Path(path))
         blob = json.dumps(payload, sort_keys=True, default=list).encode()
         return hashlib.sha256(blob).hexdigest()[:16]

@@ -155,7 +155,7 @@ class DemoWindowDataset(Dataset):
 
     def _process(self, progress: bool) -> dict[str, Any]:
         transform = self.config.build_transform()
-        fusion = self.config.views == "fusion"
+        fusion = self.config.single
         graphs: dict[str, list[Data]] = {}
         demo_of: list[int] = []
         steps: list[int] = []

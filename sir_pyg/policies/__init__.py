@@ -9,10 +9,14 @@ from sir_pyg.policies.base import (
     RolloutAgent,
     ViewSubgraph,
 )
+from sir_pyg.policies.bc_transformer_head import BCTransformerHead
 from sir_pyg.policies.builders import HEADS, OBSERVATIONS, build_policy
+from sir_pyg.policies.concat_observation_encoder import ConcatObservationEncoder
 from sir_pyg.policies.diffusion_head import DiffusionHead
 from sir_pyg.policies.graph_observation_encoder import GraphObservationEncoder
+from sir_pyg.policies.image_observation_encoder import ImageObservationEncoder
 from sir_pyg.policies.normalizer import ActionNormalizer
+from sir_pyg.policies.point_cloud_observation_encoder import PointCloudObservationEncoder
 from sir_pyg.policies.policy import Policy
 
 __all__ = [
@@ -20,11 +24,15 @@ __all__ = [
     "OBSERVATIONS",
     "ActionHead",
     "ActionNormalizer",
+    "BCTransformerHead",
+    "ConcatObservationEncoder",
     "DiffusionHead",
     "GraphObservationEncoder",
+    "ImageObservationEncoder",
     "ObservationEncoder",
     "ObservationEncoding",
     "PlanRecord",
+    "PointCloudObservationEncoder",
     "Policy",
     "PolicyAgent",
     "RolloutAgent",

@@ -45,7 +45,12 @@ def build_encoder(
     if observation in ("image", "image_film"):
         from sir_pyg.policies.image_observation_encoder import ImageObservationEncoder
 
-        kwargs = {"film": observation == "image_film", "goal_channels": goal_dim, **encoder}
+        kwargs = {
+            "film": observation == "image_film",
+            "goal_channels": goal_dim,
+            "num_views": len(views),
+            **encoder,
+        }
         return _call("model.encoder", ImageObservationEncoder, **kwargs)
     if observation == "pointcloud":
         from sir_pyg.policies.point_cloud_observation_encoder import PointCloudObservationEncoder
@@ -59,7 +64,7 @@ def build_encoder(
         image = _call(
             "model.encoder.image",
             ImageObservationEncoder,
-            **{"goal_channels": goal_dim, **encoder.get("image", {})},
+            **{"goal_channels": goal_dim, "num_views": len(views), **encoder.get("image", {})},
         )
         points = _call(
             "model.encoder.points", PointCloudObservationEncoder, **encoder.get("points", {})

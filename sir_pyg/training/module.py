@@ -74,7 +74,7 @@ class PolicyModule(L.LightningModule):
         warmup_start: float = 0.1,
         decay_every_fraction: float = 0.1,
         decay_factor: float = 0.5,
-        scene_graph: SceneGraphConfig | None = None,
+        scene_graph: SceneGraphConfig | dict[str, Any] | None = None,
         text_encoder: str = "minilm",
     ) -> None:
         super().__init__()
@@ -85,7 +85,12 @@ class PolicyModule(L.LightningModule):
         if head not in HEADS:
             raise ValueError(f"model.head must be one of {HEADS}, got {head!r}")
         views = list(views) if views is not None else ["agentview_left", "agentview_right"]
+        if isinstance(scene_graph, dict):
+            scene_graph = SceneGraphConfig(**_tuples(scene_graph))
         self.save_hyperparameters()
+        # Plain data in checkpoints (loadable with weights_only=True).
+        self.hparams["scene_graph"] = _plain(scene_graph)
+        self.hparams["views"] = views
         self.scene_graph = scene_graph
         self.text_encoder = text_encoder
         self.policy: Policy = build_policy(
@@ -105,6 +110,35 @@ class PolicyModule(L.LightningModule):
             normalization=normalization,
             n_action_steps=n_action_steps,
         )
+
+    @property
+    def model_name(self) -> str:
+        """Short name for result tables: the sparsification variant (``fc_graph`` for
+        ``none``) or the observation baseline, with ``+bc`` for the BC-Transformer head."""
+        hp: Any = self.hparams
+        if hp.observation == "graph":
+            variant = (hp.graph or {}).get("variant", c.VARIANT_SIR)
+            name = "fc_graph" if variant == c.VARIANT_NONE else str(variant)
+        else:
+            name = str(hp.observation)
+        return name + ("+bc" if hp.head == "bc_transformer" else "")
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse a checkpoint written by a model with other settings."""
+        theirs = checkpoint.get("hyper_parameters") or {}
+        diff = {
+            k: (theirs.get(k), v)
+            for k, v in self.hparams.items()
+            if k in STRUCTURAL_HPARAMS and k in theirs and _plain(theirs.get(k)) != _plain(v)
+        }
+        if diff:
+            lines = ", ".join(
+                f"{k}: checkpoint {a!r} vs config {b!r}" for k, (a, b) in diff.items()
+            )
+            raise ValueError(
+                f"the checkpoint was written by a model with other settings ({lines}); "
+                "resume with the config that wrote it, or start a new run"
+            )
 
     # -- data statistics -------------------------------------------------------------------
     def on_fit_start(self) -> None:
@@ -185,6 +219,16 @@ class PolicyModule(L.LightningModule):
         state = {k: v.detach().cpu().clone() for k, v in self.state_dict().items()}
         return AgentFactory(dict(self.hparams), state)
 
+    def untrained_agent_factory(self) -> Callable[[], RolloutAgent]:
+        """Like :meth:`agent_factory` with freshly initialised weights (the same
+        hyperparameters and action statistics): the untrained baseline of an evaluation."""
+        with torch.random.fork_rng():
+            torch.manual_seed(0)
+            fresh = PolicyModule(**dict(self.hparams))
+        fresh.policy.normalizer.load_state_dict(self.policy.normalizer.state_dict())
+        state = {k: v.detach().cpu().clone() for k, v in fresh.state_dict().items()}
+        return AgentFactory(dict(self.hparams), state)
+
 
 class AgentFactory:
     """Rebuilds a :class:`PolicyModule` from its hyperparameters and weights, and wraps its
@@ -203,11 +247,7 @@ class AgentFactory:
         self.seed = seed
 
     def module(self) -> PolicyModule:
-        hp = dict(self.hparams)
-        sg = hp.get("scene_graph")
-        if isinstance(sg, dict):
-            hp["scene_graph"] = SceneGraphConfig(**_tuples(sg))
-        module = PolicyModule(**hp)
+        module = PolicyModule(**dict(self.hparams))
         module.load_state_dict(self.state_dict)
         return module.eval()
 
@@ -219,9 +259,48 @@ class AgentFactory:
         return PolicyAgent(module.policy, module.scene_graph, module.text_encoder, seed=self.seed)
 
 
+#: Settings that change the model's parameters or inputs: a checkpoint must agree on them.
+STRUCTURAL_HPARAMS = (
+    "observation",
+    "head",
+    "node_dim",
+    "edge_dim",
+    "goal_dim",
+    "action_dim",
+    "proprio_dim",
+    "views",
+    "chunk",
+    "token_dim",
+    "graph",
+    "encoder",
+    "head_kwargs",
+    "normalization",
+    "scene_graph",
+    "text_encoder",
+)
+
+
+def _plain(value: Any) -> Any:
+    """Dataclasses → dicts, tuples → lists (recursively): comparable, weights_only-safe."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _plain(dataclasses.asdict(value))
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
 def _tuples(d: dict[str, Any]) -> dict[str, Any]:
     fields = {f.name for f in dataclasses.fields(SceneGraphConfig)}
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in fields}
+    unknown = sorted(set(d) - fields)
+    if unknown:
+        raise ValueError(f"scene_graph: unknown settings {unknown}")
+
+    def conv(v: Any) -> Any:
+        return tuple(conv(x) for x in v) if isinstance(v, list) else v
+
+    return {k: conv(v) for k, v in d.items()}
 
 
 def load_agent(checkpoint: str, seed: int = 0) -> RolloutAgent:

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
+from lightning.pytorch.utilities import rank_zero_info
 
 from sir_pyg.constants import METRIC_ROLLOUT_SUCCESS, REC_EPISODE_ID
 from sir_pyg.envs.make_env import DEFAULT_CAMERAS
@@ -53,6 +54,9 @@ def gather_objects(trainer: pl.Trainer, obj: Any) -> list[Any]:
     return out
 
 
+UNTRAINED_FILE = "untrained.jsonl"
+
+
 class RolloutEvaluation(pl.Callback):
     """Evaluate the policy by rollouts every ``every_n_epochs`` epochs and in testing.
 
@@ -74,6 +78,9 @@ class RolloutEvaluation(pl.Callback):
         save_frames: save a PNG of the first camera at every plan. (default: ``False``)
         progress: show the runner's progress bar on rank 0. (default: ``True``)
         on_test: also evaluate in ``on_test_epoch_end``. (default: ``True``)
+        compare_untrained: at the first evaluation, also run the same episodes with the
+            module's untrained initialisation (``untrained_agent_factory()``), written to
+            ``untrained.jsonl`` and logged as ``rollout/success_untrained``. (default: ``False``)
     """
 
     def __init__(
@@ -93,6 +100,7 @@ class RolloutEvaluation(pl.Callback):
         save_frames: bool = False,
         progress: bool = True,
         on_test: bool = True,
+        compare_untrained: bool = False,
     ) -> None:
         super().__init__()
         if isinstance(every_n_epochs, bool) or not isinstance(every_n_epochs, int):
@@ -116,6 +124,8 @@ class RolloutEvaluation(pl.Callback):
         self.save_frames = bool(save_frames)
         self.progress = bool(progress)
         self.on_test = bool(on_test)
+        self.compare_untrained = bool(compare_untrained)
+        self.untrained: dict[str, float] | None = None
         self.last: dict[str, float] = self._placeholder()
         self.last_results: RolloutResults | None = None
 
@@ -144,6 +154,12 @@ class RolloutEvaluation(pl.Callback):
     def _log(self, pl_module: pl.LightningModule, values: Mapping[str, float]) -> None:
         for name, value in values.items():
             pl_module.log(name, float(value), sync_dist=True)
+        if self.untrained is not None:
+            pl_module.log(
+                f"{METRIC_ROLLOUT_SUCCESS}_untrained",
+                float(self.untrained[METRIC_ROLLOUT_SUCCESS]),
+                sync_dist=True,
+            )
 
     # -- hooks -------------------------------------------------------------------------------
     def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
@@ -179,7 +195,7 @@ class RolloutEvaluation(pl.Callback):
             )
         world, rank = max(1, int(trainer.world_size)), int(trainer.global_rank)
         mine = self.seeds[rank::world]
-        model = self.model if self.model is not None else type(pl_module).__name__
+        model = self.model or str(getattr(pl_module, "model_name", type(pl_module).__name__))
         records: list[dict[str, Any]] = []
         if mine:
             shard = out if world == 1 else out.with_name(f"{out.name}.rank{rank}")
@@ -212,13 +228,54 @@ class RolloutEvaluation(pl.Callback):
             write_jsonl(out, gathered)
         self.last_results = RolloutResults(gathered, out)
         self.last = self.metrics(self.last_results)
+        if self.compare_untrained and self.untrained is None and out.name != UNTRAINED_FILE:
+            untrained = getattr(pl_module, "untrained_agent_factory", None)
+            if callable(untrained):
+                trained_results = self.last_results
+                base = self._run_untrained(trainer, pl_module, untrained)
+                self.untrained = self.metrics(base)
+                self.last_results = trained_results
+        if trainer.is_global_zero:
+            rank_zero_info(self.summary())
         return self.last_results
 
+    def _run_untrained(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, factory: Any
+    ) -> RolloutResults:
+        """The same episodes with the policy's untrained initialisation (the baseline)."""
+        saved = pl_module.agent_factory
+        try:
+            pl_module.agent_factory = factory
+            keep = self.last, self.compare_untrained
+            self.compare_untrained = False
+            results = self.evaluate(trainer, pl_module, self.out_dir / UNTRAINED_FILE)
+            self.last, self.compare_untrained = keep
+        finally:
+            pl_module.agent_factory = saved
+        return results
+
+    def summary(self) -> str:
+        """Success per task of the last evaluation (and of the untrained policy)."""
+        head = "| task | success |" + (" untrained |" if self.untrained else "")
+        lines = [head, "|---|---|" + ("---|" if self.untrained else "")]
+        for name, value in self.last.items():
+            task = name.split("/", 1)[1] if "/" in name else "all"
+            row = f"| {task} | {value:.2f} |"
+            if self.untrained:
+                row += f" {self.untrained.get(name, float('nan')):.2f} |"
+            lines.append(row)
+        return "rollout success rates:\n" + "\n".join(lines)
+
     def state_dict(self) -> dict[str, Any]:
-        return {"last": dict(self.last)}
+        state: dict[str, Any] = {"last": dict(self.last)}
+        if self.untrained is not None:
+            state["untrained"] = dict(self.untrained)
+        return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.last = {**self._placeholder(), **state_dict.get("last", {})}
+        if "untrained" in state_dict:
+            self.untrained = dict(state_dict["untrained"])
 
     def __repr__(self) -> str:
         return (

@@ -28,7 +28,10 @@ from sir_pyg.data.transforms.extract_instances import (
     binary_dilation,
     binary_opening,
 )
+from sir_pyg.data.transforms.image_observation import ImageObservation
 from sir_pyg.data.transforms.label_features import AddLabelFeatures
+from sir_pyg.data.transforms.merge_observations import MergeObservations
+from sir_pyg.data.transforms.point_cloud_observation import PointCloudObservation
 from sir_pyg.data.transforms.point_features import AddPointFeatures, backproject
 from sir_pyg.data.transforms.view_transform import EncodedViewTransform, ViewTransform
 from sir_pyg.data.vocabulary import LabelVocabulary
@@ -104,7 +107,10 @@ __all__ = [
     "BuildSplitViewGraphs",
     "EncodedViewTransform",
     "ExtractInstances",
+    "ImageObservation",
     "LabelVocabulary",
+    "MergeObservations",
+    "PointCloudObservation",
     "ViewTransform",
     "Views",
     "apply_many",

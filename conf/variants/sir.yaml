@@ -1,0 +1,16 @@
+# Sparsification ablation 'sir': SIR: per-task k, soft-histogram loss and instruction L1 (= conf/sir.yaml).
+#   lightning fit -c conf/sir.yaml -c conf/variants/sir.yaml
+trainer:
+  default_root_dir: runs/sir
+model:
+  init_args:
+    graph:
+      variant: sir
+      hidden_channels: 128
+      out_channels: 128
+      heads: 4
+      scorer_hidden_channels: 64
+      scorer_layers: 2
+      histogram_weight: 0.1
+      grounding_weight: 1.0
+      shared: true

@@ -1,0 +1,56 @@
+"""Shared fixtures: a tiny generated demo file in the embedded suite's layout (camera
+names, proprioception, 7-d actions) and an untrained crop encoder checkpoint."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sir_pyg.data.hdf5 import DemoWriter
+from sir_pyg.data.observation import Observation
+from sir_pyg.data.synthetic import synthetic_observation
+
+TINY_CAMERAS = ("agentview_left", "agentview_right")
+TINY_STEPS = 14
+TINY_DEMOS = 3
+
+
+def tiny_observation(seed: int, t: int, instruction: str = "lift the cube") -> Observation:
+    """A ray-cast observation renamed to the suite's cameras, with proprioception."""
+    obs = synthetic_observation(seed=seed, num_objects=3, size=48)
+    frames = dict(zip(TINY_CAMERAS, obs.cameras.values()))
+    proprio = np.linspace(0.0, 1.0, 9, dtype=np.float32) * (t + 1) / TINY_STEPS
+    return dataclasses.replace(
+        obs, cameras=frames, proprio=proprio, instruction=instruction, task="lift_cube"
+    )
+
+
+def write_tiny_demos(path: Path) -> Path:
+    rng = np.random.default_rng(0)
+    with DemoWriter(path) as writer:
+        for demo in range(TINY_DEMOS):
+            instruction = ["lift the cube", "stack the cube"][demo % 2]
+            obs = [tiny_observation(100 * demo + t, t, instruction) for t in range(TINY_STEPS)]
+            actions = rng.uniform(-1, 1, size=(TINY_STEPS, 7)).astype(np.float32)
+            writer.append_demo(obs, actions)
+    return path
+
+
+@pytest.fixture(scope="session")
+def tiny_demo_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_tiny_demos(tmp_path_factory.mktemp("tiny_demos") / "demos.hdf5")
+
+
+@pytest.fixture(scope="session")
+def tiny_crop_encoder(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    import torch
+
+    from sir_pyg.encoders import ResNet8, save_encoder
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("tiny_encoders") / "crop_resnet8.pt"
+    save_encoder(ResNet8(embedding_dim=37), path)
+    return path

@@ -1,0 +1,118 @@
+"""DiffusionHead: EDM preconditioning, noise schedules, masking, sampling, learning."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from sir_pyg.policies import DiffusionHead
+from sir_pyg.policies.diffusion_head import exponential_sigmas, log_logistic_sigmas
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> None:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def head(**kw: object) -> DiffusionHead:
+    torch.manual_seed(0)
+    args = {"width": 32, "encoder_layers": 1, "decoder_layers": 2, "heads": 2, **kw}
+    return DiffusionHead(16, 3, chunk=5, **args)  # type: ignore[arg-type]
+
+
+def test_log_logistic_sigmas_are_truncated_and_centred_on_sigma_data() -> None:
+    g = torch.Generator().manual_seed(0)
+    s = log_logistic_sigmas(20000, math.log(0.5), 0.5, 0.001, 80.0, generator=g)
+    assert s.min() >= 0.001 and s.max() <= 80.0
+    assert abs(s.log().median().item() - math.log(0.5)) < 0.05
+    narrow = log_logistic_sigmas(2000, math.log(0.5), 0.5, 0.4, 0.6, generator=g)
+    assert narrow.min() >= 0.4 and narrow.max() <= 0.6
+
+
+def test_exponential_sigmas() -> None:
+    s = exponential_sigmas(10, 80.0, 0.001)
+    assert s.shape == (11,) and s[-1] == 0
+    torch.testing.assert_close(s[0], torch.tensor(80.0))
+    torch.testing.assert_close(s[9], torch.tensor(0.001))
+    ratios = s[1:10] / s[:9]
+    torch.testing.assert_close(ratios, ratios[:1].expand(9))  # log-spaced
+
+
+def test_preconditioning_limits() -> None:
+    """D(a; sigma) -> a as sigma -> 0 (c_skip -> 1, c_out -> 0), and the network input is
+    scaled to unit variance for data of std sigma_data."""
+    h = head().eval()
+    memory = h.encode(torch.randn(4, 2, 16))
+    a = torch.randn(4, 5, 3)
+    d = h.denoise(a, torch.full((4,), 1e-6), memory)
+    torch.testing.assert_close(d, a, atol=1e-4, rtol=1e-4)
+    seen: list[torch.Tensor] = []
+    h.network = lambda a_in, c_noise, mem: (seen.append(a_in), torch.zeros_like(a_in))[1]  # type: ignore[method-assign]
+    sigma = torch.full((4,), 3.0)
+    big = torch.randn(4000, 5, 3) * math.sqrt(0.5**2 + 9.0)
+    h.denoise(big, sigma.repeat(1000), memory.repeat(1000, 1, 1))
+    assert abs(seen[0].std().item() - 1.0) < 0.05
+
+
+def test_padded_steps_do_not_change_the_loss() -> None:
+    h = head()
+    cond = torch.randn(3, 2, 16)
+    actions = torch.randn(3, 5, 3)
+    mask = torch.ones(3, 5, dtype=torch.bool)
+    mask[:, 3:] = False
+    other = actions.clone()
+    other[:, 3:] = 100.0
+    torch.manual_seed(1)
+    a = h.loss(cond, actions, mask)
+    torch.manual_seed(1)
+    b = h.loss(cond, other, mask)
+    torch.testing.assert_close(a, b)
+
+
+def test_sampling_is_seeded_and_shaped() -> None:
+    h = head().eval()
+    cond = torch.randn(2, 3, 16)
+    a = h.sample(cond, generator=torch.Generator().manual_seed(5))
+    b = h.sample(cond, generator=torch.Generator().manual_seed(5))
+    c = h.sample(cond, generator=torch.Generator().manual_seed(6))
+    assert a.shape == (2, 5, 3) and torch.isfinite(a).all()
+    torch.testing.assert_close(a, b)
+    assert not torch.allclose(a, c)
+
+
+def test_learns_a_condition_dependent_chunk() -> None:
+    """Two conditions, two target chunks: after training, sampling from each condition
+    lands near its own target (the head uses the condition)."""
+    h = head(sampling_steps=10)
+    cond = torch.randn(2, 2, 16)
+    target = torch.stack([torch.full((5, 3), 0.6), torch.full((5, 3), -0.6)])
+    opt = torch.optim.AdamW(h.parameters(), lr=3e-3)
+    mask = torch.ones(64, 5, dtype=torch.bool)
+    idx = torch.arange(64) % 2
+    for _ in range(300):
+        loss = h.loss(cond[idx], target[idx], mask)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    h.eval()
+    out = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    err = (out - target).abs().mean(dim=(1, 2))
+    assert (err < 0.15).all(), err
+
+
+def test_errors() -> None:
+    h = head()
+    with pytest.raises(ValueError, match=r"\[B, S, 16\]"):
+        h.sample(torch.randn(2, 16))
+    with pytest.raises(ValueError, match=r"actions must be \[B, 5, 3\]"):
+        h.loss(torch.randn(2, 2, 16), torch.randn(2, 4, 3), torch.ones(2, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="divisible"):
+        DiffusionHead(16, 3, width=30, heads=4)
+    with pytest.raises(ValueError, match="sigma_min < sigma_max"):
+        DiffusionHead(16, 3, sigma_min=1.0, sigma_max=0.5)
+    assert "DiffusionHead(cond=16" in repr(h)

@@ -1,0 +1,118 @@
+"""Every training config parses (``--print_config``) and trains one batch (``fast_dev_run``)
+on a tiny generated demo file, stacked on ``conf/sir.yaml`` as documented."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from sir_pyg.cli import _model_class, main
+from sir_pyg.training import PolicyModule
+
+ROOT = Path(__file__).resolve().parents[2]
+CONF = ROOT / "conf"
+EXPERIMENTS = sorted(
+    str(p.relative_to(CONF)) for p in CONF.glob("*/*.yaml") if p.parent.name != "pretrain"
+)
+
+
+@pytest.fixture(autouse=True)
+def plain_argv(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(sys, "argv", ["lightning"])
+
+
+def tiny_args(demo: Path, crop: Path, root: Path, *configs: str) -> list[str]:
+    args = ["fit", "-c", str(CONF / "sir.yaml")]
+    for cfg in configs:
+        args += ["-c", str(CONF / cfg)]
+    pts = root / "pointnet.pt"
+    return [
+        *args,
+        "--trainer.fast_dev_run",
+        "true",
+        "--trainer.default_root_dir",
+        str(root),
+        "--trainer.enable_progress_bar",
+        "false",
+        "--trainer.enable_model_summary",
+        "false",
+        "--trainer.accelerator",
+        "cpu",
+        "--data.init_args.data_path",
+        str(demo),
+        "--data.init_args.collect",
+        "null",
+        "--data.init_args.cache_dir",
+        str(root / "cache"),
+        "--data.init_args.batch_size",
+        "4",
+        "--data.init_args.progress",
+        "false",
+        "--data.init_args.text_encoder",
+        "hashing",
+        "--data.init_args.pretrain.max_epochs",
+        "1",
+        "--data.init_args.pretrain.batch_size",
+        "16",
+        "--data.init_args.scene_graph.crop_encoder",
+        str(crop),
+        "--data.init_args.scene_graph.point_encoder",
+        str(pts),
+    ]
+
+
+def test_every_experiment_config_is_listed() -> None:
+    assert {"variants/sir.yaml", "variants/fc_graph.yaml", "baselines/image.yaml"} <= set(
+        EXPERIMENTS
+    )
+    assert len(EXPERIMENTS) == 6 + 4 + 6 + 2 + 1
+
+
+@pytest.mark.parametrize("config", ["sir.yaml", *EXPERIMENTS])
+def test_print_config(config: str, capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["fit", "-c", str(CONF / "sir.yaml")]
+    if config != "sir.yaml":
+        args += ["-c", str(CONF / config)]
+    with pytest.raises(SystemExit) as exit_info:
+        main([*args, "--print_config"])
+    assert exit_info.value.code in (0, None)
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["model"]["class_path"] == "sir_pyg.training.PolicyModule"
+    own = yaml.safe_load((CONF / config).read_text())
+    # What the experiment file sets is what the stacked config holds.
+    for section in ("model", "data"):
+        for key, value in (own.get(section, {}).get("init_args") or {}).items():
+            if not isinstance(value, dict):
+                assert printed[section]["init_args"][key] == value, (config, key)
+    assert printed["trainer"]["default_root_dir"] == own["trainer"]["default_root_dir"]
+
+
+@pytest.mark.parametrize("config", ["sir.yaml", *EXPERIMENTS])
+def test_fast_dev_run(
+    config: str, tiny_demo_file: Path, tiny_crop_encoder: Path, tmp_path: Path
+) -> None:
+    extra = [] if config == "sir.yaml" else [config]
+    cli = main(tiny_args(tiny_demo_file, tiny_crop_encoder, tmp_path, *extra))
+    module = cli.model
+    assert isinstance(module, PolicyModule)
+    assert cli.trainer.state.finished
+    # Dimensions came from the data module (link_arguments), not from the config.
+    dm = cli.datamodule
+    assert module.hparams["goal_dim"] == dm.goal_dim == 64
+    assert module.hparams["action_dim"] == dm.action_dim == 7
+    assert module.hparams["proprio_dim"] == dm.proprio_dim == 9
+    assert module.hparams["node_dim"] == dm.node_dim
+    assert module.policy.normalizer.fitted
+    assert "train/loss" in cli.trainer.callback_metrics
+
+
+def test_model_class_is_read_from_stacked_configs(tmp_path: Path) -> None:
+    other = tmp_path / "x.yaml"
+    other.write_text("model:\n  class_path: my.Module\n")
+    assert _model_class(["fit", "-c", str(CONF / "sir.yaml")]).endswith("PolicyModule")
+    assert _model_class(["fit", "-c", str(CONF / "sir.yaml"), "-c", str(other)]) == "my.Module"
+    assert _model_class(["fit", "--model", "a.B"]) == "a.B"
+    assert _model_class(["fit"]) is None

@@ -1,0 +1,153 @@
+"""PolicyModule: schedule, checkpoints (save -> load gives identical actions, other
+configs refused), NaN losses stop with a clear message, untrained baseline, DDP."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
+
+from sir_pyg.training import AgentFactory, PolicyModule, load_agent, warmup_step_decay
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "policies"))
+import itertools
+
+from _tiny_policy import tiny_data, tiny_module
+from conftest import tiny_observation
+
+
+@pytest.fixture(scope="module")
+def dm(tiny_demo_file: Path, tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    return tiny_data(tiny_demo_file, tmp_path_factory.mktemp("cache"))
+
+
+def trainer(root: Path, epochs: int, **kw: object) -> L.Trainer:
+    return L.Trainer(
+        max_epochs=epochs,
+        accelerator="cpu",
+        devices=1,
+        default_root_dir=str(root),
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        logger=False,
+        callbacks=[ModelCheckpoint(dirpath=str(root / "ckpt"), save_last=True)],
+        **kw,  # type: ignore[arg-type]
+    )
+
+
+def test_schedule_warmup_then_step_decay() -> None:
+    total = 100
+    f = [warmup_step_decay(s, total) for s in range(total)]
+    assert f[0] == pytest.approx(0.1)
+    assert f[4] == pytest.approx(0.1 + 0.9 * 4 / 5)
+    assert f[5] == 1.0 and f[14] == 1.0
+    assert f[15] == 0.5 and f[25] == 0.25
+    assert all(a >= b for a, b in itertools.pairwise(f))
+    with pytest.raises(ValueError, match="total_steps"):
+        warmup_step_decay(0, 0)
+
+
+def test_fit_then_checkpoint_gives_identical_actions(dm, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    torch.manual_seed(0)
+    module = tiny_module(dm)
+    t = trainer(tmp_path, 2)
+    t.fit(module, datamodule=dm)
+    ckpt = tmp_path / "ckpt" / "last.ckpt"
+    assert ckpt.is_file()
+    obs = tiny_observation(7, 3)
+    live = AgentFactory(dict(module.hparams), module.state_dict())()
+    loaded = load_agent(str(ckpt))
+    live.reset()
+    loaded.reset()
+    a, sub_a = live.plan(obs)
+    b, sub_b = loaded.plan(obs)
+    np.testing.assert_array_equal(a, b)
+    assert a.shape == (10, 7) and np.isfinite(a).all()
+    assert sub_a == sub_b and set(sub_a) == set(dm.views)
+    for view, sg in sub_a.items():
+        assert len(sg.names) == len(sg.kept) == len(sg.score) == len(sg.weight) > 0
+        assert sum(sg.kept) == len(obs.relevant & set(sg.names)), view
+    # The module also loads with Lightning's own loader, weights_only (plain hparams).
+    again = PolicyModule.load_from_checkpoint(str(ckpt), weights_only=True)
+    assert again.policy.normalizer.fitted
+    # The untrained baseline shares the statistics but not the weights.
+    base = module.untrained_agent_factory()()
+    base.reset()
+    c, _ = base.plan(obs)
+    assert not np.allclose(a, c)
+
+
+def test_checkpoint_of_another_config_is_refused(dm, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    module = tiny_module(dm)
+    t = trainer(tmp_path, 1)
+    t.fit(module, datamodule=dm)
+    other = tiny_module(dm, graph={"variant": "topk", "k": 3, "hidden_channels": 32})
+    with pytest.raises(ValueError, match=r"other settings.*graph"):
+        trainer(tmp_path / "b", 2).fit(
+            other, datamodule=dm, ckpt_path=str(tmp_path / "ckpt" / "last.ckpt")
+        )
+
+
+def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(
+    dm,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,  # type: ignore[no-untyped-def]
+) -> None:
+    module = tiny_module(dm)
+    trainer(tmp_path, 1).fit(module, datamodule=dm)
+    good = tmp_path / "ckpt" / "last.ckpt"
+    stamp = good.stat().st_mtime_ns
+    monkeypatch.setattr(module.policy.head, "loss", lambda *a, **k: torch.tensor(float("nan")))
+    with pytest.raises(
+        FloatingPointError,
+        match=r"non-finite (train|val) loss nan.*Last good checkpoint: .*last.ckpt",
+    ):
+        trainer(tmp_path, 3).fit(module, datamodule=dm, ckpt_path=str(good))
+    assert good.stat().st_mtime_ns == stamp
+    torch.load(good, weights_only=False)
+
+
+def test_bad_settings() -> None:
+    with pytest.raises(ValueError, match=r"model\.observation must be one of"):
+        PolicyModule(observation="video", node_dim=4)
+    with pytest.raises(ValueError, match=r"model\.head must be one of"):
+        PolicyModule(head="gpt", node_dim=4)
+    with pytest.raises(ValueError, match=r"model\.graph\.variant must be one of"):
+        PolicyModule(node_dim=4, graph={"variant": "best"})
+    with pytest.raises(TypeError, match=r"model\.graph settings"):
+        PolicyModule(node_dim=4, graph={"variant": "sir", "widht": 3})
+    with pytest.raises(ValueError, match="node_dim must be >= 1"):
+        PolicyModule()
+    with pytest.raises(ValueError, match="no `scene_graph`"):
+        AgentFactory({"scene_graph": None}, {})
+
+
+def test_model_names() -> None:
+    assert PolicyModule(node_dim=4).model_name == "sir"
+    assert PolicyModule(node_dim=4, graph={"variant": "none"}).model_name == "fc_graph"
+    bc = PolicyModule(node_dim=4, head="bc_transformer", head_kwargs={"width": 32})
+    assert bc.model_name == "sir+bc"
+
+
+@pytest.mark.slow
+def test_ddp_two_cpu_processes(dm, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """Lightning's DDP plumbing with two CPU processes (gloo): unchanged module code."""
+    module = tiny_module(dm)
+    t = L.Trainer(
+        max_epochs=1,
+        accelerator="cpu",
+        devices=2,
+        strategy="ddp_spawn",
+        default_root_dir=str(tmp_path),
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        logger=False,
+        enable_checkpointing=False,
+    )
+    t.fit(module, datamodule=dm)
+    assert t.state.finished
