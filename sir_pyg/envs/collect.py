@@ -30,7 +30,8 @@ CLI::
 
     python -m sir_pyg.envs.collect --out data/demos.hdf5 \\
         --tasks lift_red_cube lift_blue_cylinder --demos-per-task 5 --workers 2
-    python -m sir_pyg.envs.collect --out data/demos.hdf5 --tasks all
+    python -m sir_pyg.envs.collect --out data/demos.hdf5          # the default dataset:
+        # every task × CLI_DEFAULT_DEMOS_PER_TASK (6) = 126 demos, ~8 min on 2 cores
 """
 
 from __future__ import annotations
@@ -68,9 +69,13 @@ __all__ = [
 COLLECTION_SEED_OFFSET = 1_000_000
 #: ``env_args["env_name"]`` of files written here.
 ENV_NAME = "sir_pyg_tabletop"
-#: Default demos per task of the CLI: 5 tasks × 20 demos, about 8 minutes on 2 cores at 128²
-#: (measured ~12 demos/min with 1 or 2 workers); raise it with ``--demos-per-task``.
-CLI_DEFAULT_DEMOS_PER_TASK = 20
+#: Default demos per task of the CLI. The CLI's default task list is every task (21), so the
+#: default dataset is 21 × 6 = 126 demos at 128² with two cameras: about 8 minutes on 2 idle
+#: cores with 2 workers. Measured on every task × 2 demos while other jobs loaded the 2 cores
+#: (load ~6): 336 s wall, 50 s main-process + 241 s worker CPU = 6.9 CPU-s per demo, i.e.
+#: ≈ 15.8 demos/min on 2 idle cores (the lift-only benchmark measured 20.6 with shorter
+#: episodes). Raise it with ``--demos-per-task``.
+CLI_DEFAULT_DEMOS_PER_TASK = 6
 
 
 def episode_seed(task: str, episode: int, attempt: int = 0, seed: int = 0) -> int:
