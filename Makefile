@@ -7,7 +7,7 @@ EXTRAS ?= dev,text,clip,sim
 STAMP := $(VENV)/.sir_pyg-installed-$(EXTRAS)
 PYTEST_ARGS ?=
 
-.PHONY: venv test test-all lint typecheck bench train clean
+.PHONY: venv system test test-all lint typecheck bench train clean
 
 # (Re)install when pyproject.toml changes; the stamp is per extras set.
 $(STAMP): pyproject.toml
@@ -20,11 +20,22 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# System packages: Debian's chromium renders the HTML report in a test (skipped, with the
+# install command, where it cannot be installed: not root or no apt-get).
+system:
+	@if command -v chromium >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		echo "installing chromium (headless browser for the report test)"; \
+		(apt-get install -y -qq chromium >/dev/null 2>&1 || \
+		 (apt-get update -qq >/dev/null 2>&1 && apt-get install -y -qq chromium >/dev/null 2>&1)) || \
+		echo "warning: could not install chromium; the HTML report test will be skipped" >&2; \
+	else echo "note: chromium missing (apt-get install -y chromium); its test will be skipped" >&2; fi
+
 # Fast default suite (minutes). Heavier tests are marked `slow`: `make test-all`.
-test: $(STAMP)
+test: $(STAMP) system
 	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
-test-all: $(STAMP)
+test-all: $(STAMP) system
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 lint: $(STAMP)
@@ -38,11 +49,11 @@ typecheck: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/bench_sparse_gatv2.py $(BENCH_ARGS)
 
-# The main job (`lightning fit -c conf/sir.yaml`) arrives with the policies issue.
+# The main job: collects the demos (scripted experts), pre-trains the crop encoder, builds
+# the scene-graph cache, trains SIR and prints the final rollout success (trained vs
+# untrained). Resumable: re-run after a kill (training resumes from runs/sir/checkpoints/last.ckpt).
 train: $(STAMP)
-	@echo "make train: the SIR training job is not implemented yet (it arrives with the" >&2
-	@echo "policies/training issue). What works today: make test, make bench." >&2
-	@exit 2
+	$(VENV)/bin/lightning fit -c conf/sir.yaml --ckpt_path last $(TRAIN_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -1,0 +1,111 @@
+"""PolicyAgent on the embedded suite: the same transform as training, sub-graphs of every
+view, and one rollout through the runner with an AgentFactory (picklable)."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from sir_pyg.data.datamodule import ActionStats
+from sir_pyg.data.scene_graph_config import SceneGraphConfig
+from sir_pyg.policies.agent import PolicyAgent
+from sir_pyg.training import AgentFactory, PolicyModule
+
+pytest.importorskip("robosuite")
+
+LABELS = (
+    "robot",
+    "gripper",
+    "table",
+    "red_cube",
+    "green_cube",
+    "blue_cylinder",
+    "yellow_cylinder",
+    "orange_ball",
+    "other",
+)
+
+
+def module() -> PolicyModule:
+    sg = SceneGraphConfig(modalities=("label", "box"), labels=LABELS, other_label="other")
+    torch.manual_seed(0)
+    m = PolicyModule(
+        node_dim=sg.node_dim,
+        edge_dim=sg.edge_dim,
+        goal_dim=64,
+        proprio_dim=9,
+        scene_graph=sg,
+        text_encoder="hashing",
+        token_dim=32,
+        graph={"variant": "sir", "hidden_channels": 32, "scorer_hidden_channels": 16},
+        head_kwargs={"width": 32, "encoder_layers": 1, "decoder_layers": 1, "heads": 2},
+    )
+    stats = ActionStats(
+        mean=torch.zeros(7), std=torch.ones(7), min=-torch.ones(7), max=torch.ones(7)
+    )
+    m.policy.normalizer.set_stats(**stats.to_dict())
+    return m
+
+
+def test_plan_on_a_real_observation() -> None:
+    from sir_pyg.envs.make_env import make_env
+
+    env = make_env("lift_red_cube", seed=3, image_size=64)
+    try:
+        obs = env.reset()
+    finally:
+        env.close()
+    assert obs is not None
+    m = module()
+    agent = PolicyAgent(m.policy, m.scene_graph, "hashing")  # type: ignore[arg-type]
+    agent.reset()
+    chunk, views = agent.plan(obs)
+    assert chunk.shape == (10, 7) and np.isfinite(chunk).all()
+    assert set(views) == {"agentview_left", "agentview_right"}
+    for sg in views.values():
+        # SIR keeps k = number of visible relevant nodes (which ones: the untrained scorer's
+        # choice).
+        assert sum(sg.kept) == len(set(sg.names) & obs.relevant)
+        assert all(w == 0 for w, k in zip(sg.weight, sg.kept) if not k)
+    agent.reset()
+    again, _ = agent.plan(obs)
+    np.testing.assert_array_equal(chunk, again)  # reset restarts the sampler's seed
+
+
+def test_goal_size_mismatch_is_an_error() -> None:
+    m = module()
+    with pytest.raises(ValueError, match="gives 384-d goals, the policy expects 64"):
+        PolicyAgent(m.policy, m.scene_graph, "minilm")  # type: ignore[arg-type]
+
+
+def test_rollout_with_an_agent_factory(tmp_path: Path) -> None:
+    from sir_pyg.eval.runner import run
+
+    m = module()
+    factory = m.agent_factory()
+    assert isinstance(pickle.loads(pickle.dumps(factory)), AgentFactory)
+    out = tmp_path / "rollouts.jsonl"
+    results = run(
+        factory,
+        ["lift_red_cube"],
+        1,
+        seeds=[5],
+        out=out,
+        image_size=64,
+        horizons={"lift": 20},
+        progress=False,
+        model=m.model_name,
+    )
+    (record,) = [json.loads(line) for line in out.read_text().splitlines()]
+    assert record["model"] == "sir" and record["steps"] == 20 and not record["success"]
+    assert record["failure"] is None
+    assert [p["step"] for p in record["plans"]] == [0, 10]
+    for plan in record["plans"]:
+        for sg in plan["views"].values():
+            assert sum(sg["kept"]) == len(set(sg["names"]) & set(record["relevant"]))
+    assert results.success_rate() == 0.0
