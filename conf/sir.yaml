@@ -9,6 +9,8 @@
 # pre-trains the crop encoder (both resumable), then builds the scene-graph cache.
 # Resume a killed run: lightning fit -c conf/sir.yaml --ckpt_path last
 # Variants stack on top: lightning fit -c conf/sir.yaml -c conf/variants/topk.yaml
+# EMA of the weights (Lightning's weight averaging):
+#   --trainer.callbacks+=lightning.pytorch.callbacks.EMAWeightAveraging --trainer.callbacks.decay=0.999
 seed_everything: 0
 trainer:
   accelerator: auto

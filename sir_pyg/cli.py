@@ -110,7 +110,7 @@ def main(args: Sequence[str] | None = None) -> LightningCLI:
         subclass_mode_model=True,
         subclass_mode_data=True,
         save_config_kwargs={"overwrite": True},
-        args=argv,
+        args=list(args) if args is not None else None,
         auto_configure_optimizers=False,
     )
 
