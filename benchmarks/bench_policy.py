@@ -14,11 +14,13 @@
 
 Observations are real renders of the embedded suite (``lift_red_cube``, small random
 actions), collected first in a child process (rendering is not part of the control step;
-the timing process never opens a GL context). The crop encoder has random weights and the
-action statistics are ``[-1, 1]`` (weights do not change the latency). The goal embedding
-is computed once per instruction, as in rollouts (:class:`EmbeddingCache`).
+the timing process never opens a GL context, and importing triton, which torch_geometric
+pulls in, after ``make_env`` has created its renderer segfaults). The crop encoder has
+random weights and the action statistics are ``[-1, 1]`` (weights do not change the
+latency). The goal embedding is computed once per instruction, as in rollouts
+(:class:`EmbeddingCache`).
 
-    python benchmarks/bench_policy.py                         # ~4-5 min on 2 cores
+    python benchmarks/bench_policy.py                         # ~3.5 min on 2 cores
     python benchmarks/bench_policy.py --steps 200 --threads 2 --rows sir label+box
     python benchmarks/bench_policy.py --omp-wait-policy inherit --out /tmp/policy.json
     python benchmarks/bench_policy.py --profile               # torch.profiler of a step
