@@ -33,10 +33,10 @@ system:
 
 # Fast default suite (minutes). Heavier tests are marked `slow`: `make test-all`.
 test: $(STAMP) system
-	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 test-all: $(STAMP) system
-	$(PY) -m pytest $(PYTEST_ARGS)
+	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check sir_pyg tests benchmarks examples
@@ -51,9 +51,10 @@ bench: $(STAMP)
 
 # The main job: collects the demos (scripted experts), pre-trains the crop encoder, builds
 # the scene-graph cache, trains SIR and prints the final rollout success (trained vs
-# untrained). Resumable: re-run after a kill (training resumes from runs/sir/checkpoints/last.ckpt).
+# untrained). OMP_WAIT_POLICY=PASSIVE: with rendering/rollout workers beside the trainer,
+# OpenMP's spinning threads slow torch 10-80x on 2 cores (measured). Resumable: re-run after a kill (training resumes from runs/sir/checkpoints/last.ckpt).
 train: $(STAMP)
-	$(VENV)/bin/lightning fit -c conf/sir.yaml --ckpt_path last $(TRAIN_ARGS)
+	OMP_WAIT_POLICY=PASSIVE $(VENV)/bin/lightning fit -c conf/sir.yaml --ckpt_path last $(TRAIN_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -271,6 +271,11 @@ class DemoDataModule(L.LightningDataModule):
     def val_dataloader(self) -> DataLoader:
         return self._loader(self.val_demos or self.train_demos[:1], shuffle=False)
 
+    def test_dataloader(self) -> DataLoader:
+        """The validation demos (``lightning test`` reports their losses; the rollout
+        callback evaluates the policy in the simulator)."""
+        return self.val_dataloader()
+
     # Dimensions for LightningCLI.link_arguments (available after setup()).
     @property
     def node_dim(self) -> int:

@@ -131,6 +131,8 @@ class DiffusionHead(ActionHead):
         sigma_scale (float, optional): Scale of the log-logistic training noise.
             (default: ``0.5``)
         sampling_steps (int, optional): Sampler steps. (default: ``10``)
+        max_cond_tokens (int, optional): Most condition tokens (learned positions).
+            (default: ``256``)
 
     Shapes:
         - **cond:** :math:`(B, S, D)`; **actions:** :math:`(B, T, D_a)`; **mask:** :math:`(B, T)`
@@ -152,6 +154,7 @@ class DiffusionHead(ActionHead):
         sigma_max: float = 80.0,
         sigma_scale: float = 0.5,
         sampling_steps: int = 10,
+        max_cond_tokens: int = 256,
     ) -> None:
         super().__init__()
         for name, value in (
@@ -179,7 +182,7 @@ class DiffusionHead(ActionHead):
         self.sampling_steps = sampling_steps
 
         self.cond_in = nn.Linear(cond_channels, width)
-        self.cond_pos = nn.Parameter(torch.zeros(1, 64, width))
+        self.cond_pos = nn.Parameter(torch.zeros(1, max_cond_tokens, width))
         layer = nn.TransformerEncoderLayer(
             width, heads, 4 * width, dropout, activation="gelu", batch_first=True, norm_first=True
         )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 from collections.abc import Callable
 from typing import Any
 
@@ -224,7 +225,7 @@ class PolicyModule(L.LightningModule):
         hyperparameters and action statistics): the untrained baseline of an evaluation."""
         with torch.random.fork_rng():
             torch.manual_seed(0)
-            fresh = PolicyModule(**dict(self.hparams))
+            fresh = PolicyModule(**init_hparams(self.hparams))
         fresh.policy.normalizer.load_state_dict(self.policy.normalizer.state_dict())
         state = {k: v.detach().cpu().clone() for k, v in fresh.state_dict().items()}
         return AgentFactory(dict(self.hparams), state)
@@ -247,7 +248,7 @@ class AgentFactory:
         self.seed = seed
 
     def module(self) -> PolicyModule:
-        module = PolicyModule(**dict(self.hparams))
+        module = PolicyModule(**init_hparams(self.hparams))
         module.load_state_dict(self.state_dict)
         return module.eval()
 
@@ -278,6 +279,13 @@ STRUCTURAL_HPARAMS = (
     "scene_graph",
     "text_encoder",
 )
+
+
+def init_hparams(hparams: Any) -> dict[str, Any]:
+    """The saved hyperparameters that are :class:`PolicyModule` arguments (LightningCLI adds
+    bookkeeping entries such as ``_class_path``)."""
+    names = set(inspect.signature(PolicyModule.__init__).parameters) - {"self"}
+    return {k: v for k, v in dict(hparams).items() if k in names}
 
 
 def _plain(value: Any) -> Any:

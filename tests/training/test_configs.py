@@ -12,6 +12,9 @@ import yaml
 from sir_pyg.cli import _model_class, main
 from sir_pyg.training import PolicyModule
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from conftest import tiny_observation
+
 ROOT = Path(__file__).resolve().parents[2]
 CONF = ROOT / "conf"
 EXPERIMENTS = sorted(
@@ -107,6 +110,12 @@ def test_fast_dev_run(
     assert module.hparams["node_dim"] == dm.node_dim
     assert module.policy.normalizer.fitted
     assert "train/loss" in cli.trainer.callback_metrics
+    if config == "sir.yaml":
+        # The hyperparameters LightningCLI saved rebuild the agent (rollout workers do this).
+        agent = module.agent_factory()()
+        agent.reset()
+        chunk, views = agent.plan(tiny_observation(3, 2))
+        assert chunk.shape == (10, 7) and set(views) == set(dm.views)
 
 
 def test_model_class_is_read_from_stacked_configs(tmp_path: Path) -> None:
