@@ -185,23 +185,15 @@ class DemoDataModule(L.LightningDataModule):
         """Collect missing demos (``collect``), then pre-train missing encoders
         (``pretrain``); both keep what an earlier, killed run finished."""
         if self.collect is not None:
-            from sir_pyg.envs.collect import collect
+            from sir_pyg.envs.collect import existing_slots
 
             col = self.collect
-            report = collect(
-                self.data_path,
-                suite_tasks(col.tasks),
-                col.demos_per_task,
-                seed=col.seed,
-                workers=col.workers,
-                cameras=list(self.scene_graph.cameras),
-                image_size=col.image_size,
-                noise=col.noise,
-                max_steps=col.max_steps,
-                progress=self.progress,
-            )
-            if report.written:
-                rank_zero_info(str(report))
+            tasks = suite_tasks(col.tasks)
+            wanted = {(t, i) for t in tasks for i in range(col.demos_per_task)}
+            # Opening the file to continue it changes its mtime (and the scene-graph cache
+            # key): only collect when slots are missing.
+            if wanted - existing_slots(self.data_path):
+                self._collect(tasks)
         if not self.data_path.is_file():
             raise FileNotFoundError(
                 f"demo file {str(self.data_path)!r} does not exist; collect it with "
@@ -223,6 +215,25 @@ class DemoDataModule(L.LightningDataModule):
 
             rank_zero_info(f"pre-training the {kind} encoder -> {path}")
             ensure_encoder(kind, path, self.data_path, dim, self.pretrain, list(sg.cameras))
+
+    def _collect(self, tasks: list[str]) -> None:
+        from sir_pyg.envs.collect import collect
+
+        col = self.collect
+        assert col is not None
+        report = collect(
+            self.data_path,
+            tasks,
+            col.demos_per_task,
+            seed=col.seed,
+            workers=col.workers,
+            cameras=list(self.scene_graph.cameras),
+            image_size=col.image_size,
+            noise=col.noise,
+            max_steps=col.max_steps,
+            progress=self.progress,
+        )
+        rank_zero_info(str(report))
 
     def setup(self, stage: str | None = None) -> None:
         if self.dataset is not None:

@@ -343,6 +343,11 @@ def resolve_tasks(tasks: Iterable[str]) -> list[str]:
     return out
 
 
+def existing_slots(out: str | os.PathLike[str]) -> set[tuple[str, int]]:
+    """``(task, episode)`` slots of the demos already in ``out`` (empty if it is missing)."""
+    return _existing(Path(out))
+
+
 def _existing(out: Path) -> set[tuple[str, int]]:
     """``(task, episode)`` pairs of the demos already in ``out``."""
     if not out.exists():
