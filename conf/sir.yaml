@@ -15,7 +15,7 @@ seed_everything: 0
 trainer:
   accelerator: auto
   devices: 1
-  max_epochs: 12
+  max_epochs: 30
   log_every_n_steps: 20
   gradient_clip_val: 1.0
   default_root_dir: runs/sir
@@ -40,10 +40,10 @@ trainer:
       init_args:
         tasks: [lift_blue_cylinder, lift_green_cube, lift_orange_ball, lift_red_cube,
                 lift_yellow_cylinder]
-        episodes: 6
-        every_n_epochs: 12  # = max_epochs: one final evaluation
+        episodes: 4
+        every_n_epochs: 30  # = max_epochs: one final evaluation
         compare_untrained: true
-        workers: 2
+        workers: 1
         out_dir: rollouts  # -> <default_root_dir>/rollouts (sir_pyg.cli)
         model: null  # the module's model_name (sir, topk, image, ...)
         train_seed: 0
@@ -71,12 +71,12 @@ model:
       heads: 4
       sampling_steps: 10
     normalization: minmax
-    lr: 0.0003
+    lr: 0.001
     weight_decay: 0.001
     warmup_fraction: 0.05
     warmup_start: 0.1
     decay_every_fraction: 0.1
-    decay_factor: 0.7
+    decay_factor: 0.8
 data:
   class_path: sir_pyg.data.datamodule.DemoDataModule
   init_args:
@@ -93,7 +93,7 @@ data:
       workers: 2
       noise: 0.0
     pretrain:
-      max_epochs: 4
+      max_epochs: 2
       batch_size: 128
       every: 10
       crop_encoder: resnet8
