@@ -235,7 +235,7 @@ class RolloutEvaluation(pl.Callback):
                 base = self._run_untrained(trainer, pl_module, untrained)
                 self.untrained = self.metrics(base)
                 self.last_results = trained_results
-        if trainer.is_global_zero:
+        if rank == 0:
             rank_zero_info(self.summary())
         return self.last_results
 

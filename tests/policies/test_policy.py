@@ -25,7 +25,7 @@ def batch(dm) -> dict[str, Batch]:  # type: ignore[no-untyped-def]
 
 
 def snapshot(batch: dict[str, Batch]) -> dict[str, dict[str, object]]:
-    return {v: {k: copy.deepcopy(b[k]) for k in b} for v, b in batch.items()}
+    return {v: {k: copy.deepcopy(b[k]) for k in b.keys()} for v, b in batch.items()}  # noqa: SIM118
 
 
 def test_forward_returns_loss_and_info_and_does_not_mutate(dm, batch) -> None:  # type: ignore[no-untyped-def]

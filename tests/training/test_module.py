@@ -47,7 +47,7 @@ def test_schedule_warmup_then_step_decay() -> None:
     assert f[4] == pytest.approx(0.1 + 0.9 * 4 / 5)
     assert f[5] == 1.0 and f[14] == 1.0
     assert f[15] == 0.5 and f[25] == 0.25
-    assert all(a >= b for a, b in itertools.pairwise(f))
+    assert all(a >= b for a, b in itertools.pairwise(f[5:]))
     with pytest.raises(ValueError, match="total_steps"):
         warmup_step_decay(0, 0)
 
