@@ -17,6 +17,7 @@ their JSON layout is documented in ``docs/architecture.md``.
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass, field
 from typing import Any, Protocol, TypeAlias, runtime_checkable
 
@@ -50,7 +51,7 @@ class ObservationEncoding:
     graphs: dict[str, Batch] = field(default_factory=dict)
 
 
-class ObservationEncoder(nn.Module):
+class ObservationEncoder(nn.Module, abc.ABC):
     """Base class: ``forward(obs, goal) -> ObservationEncoding``.
 
     Subclasses set :attr:`out_channels` (token width) and :attr:`num_tokens` (``S``
@@ -60,11 +61,12 @@ class ObservationEncoder(nn.Module):
     out_channels: int
     num_tokens: int
 
-    def forward(self, obs: ObsBatch, goal: Tensor) -> ObservationEncoding:  # pragma: no cover
-        raise NotImplementedError(f"{type(self).__name__} must implement forward()")
+    @abc.abstractmethod
+    def forward(self, obs: ObsBatch, goal: Tensor) -> ObservationEncoding:
+        """Encode a batch of observations given the goals ``[B, G]``."""
 
 
-class ActionHead(nn.Module):
+class ActionHead(nn.Module, abc.ABC):
     """Base class of action generators over condition tokens.
 
     ``loss(cond [B, S, D], actions [B, T, Da], mask [B, T] bool) -> 0-d Tensor`` on
@@ -77,11 +79,13 @@ class ActionHead(nn.Module):
     action_dim: int
     chunk: int
 
-    def loss(self, cond: Tensor, actions: Tensor, mask: Tensor) -> Tensor:  # pragma: no cover
-        raise NotImplementedError(f"{type(self).__name__} must implement loss()")
+    @abc.abstractmethod
+    def loss(self, cond: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
+        """The training loss on normalised actions (padding excluded)."""
 
-    def sample(self, cond: Tensor, generator: Any | None = None) -> Tensor:  # pragma: no cover
-        raise NotImplementedError(f"{type(self).__name__} must implement sample()")
+    @abc.abstractmethod
+    def sample(self, cond: Tensor, generator: Any | None = None) -> Tensor:
+        """Normalised action chunks ``[B, T, Da]``."""
 
 
 @dataclass
