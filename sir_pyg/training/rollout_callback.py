@@ -235,7 +235,7 @@ class RolloutEvaluation(pl.Callback):
                 base = self._run_untrained(trainer, pl_module, untrained)
                 self.untrained = self.metrics(base)
                 self.last_results = trained_results
-        if rank == 0:
+        if rank == 0 and out.name != UNTRAINED_FILE:
             rank_zero_info(self.summary())
         return self.last_results
 
@@ -259,7 +259,7 @@ class RolloutEvaluation(pl.Callback):
         head = "| task | success |" + (" untrained |" if self.untrained else "")
         lines = [head, "|---|---|" + ("---|" if self.untrained else "")]
         for name, value in self.last.items():
-            task = name.split("/", 1)[1] if "/" in name else "all"
+            task = name[len(METRIC_ROLLOUT_SUCCESS) + 1 :] or "all"
             row = f"| {task} | {value:.2f} |"
             if self.untrained:
                 row += f" {self.untrained.get(name, float('nan')):.2f} |"
