@@ -13,10 +13,6 @@ from sir_pyg.nn.scene_graph_encoder import SceneGraphEncoder
 from sir_pyg.policies.base import ObsBatch, ObservationEncoder, ObservationEncoding
 
 
-def _field(data: Batch, key: str) -> Tensor | None:
-    return data.get(key, None)
-
-
 class GraphObservationEncoder(ObservationEncoder):
     r"""Embeds the scene graph of each view (Split-View) or one Fusion Graph with the SIR
     module (:class:`~sir_pyg.nn.SceneGraphEncoder`: goal-conditioned node scoring,
@@ -115,9 +111,9 @@ class GraphObservationEncoder(ObservationEncoder):
                 data[c.EDGE_INDEX],
                 batch,
                 goal,
-                edge_attr=_field(data, c.EDGE_ATTR),
-                k=_field(data, c.K),
-                relevant=_field(data, c.RELEVANT),
+                edge_attr=data.get(c.EDGE_ATTR),
+                k=data.get(c.K),
+                relevant=data.get(c.RELEVANT),
             )
             tokens.append(out.embedding)
             masks[view] = out.node_mask

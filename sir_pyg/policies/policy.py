@@ -24,10 +24,6 @@ def reference_view(obs: ObsBatch) -> Batch:
     return obs
 
 
-def _field(data: Batch, key: str) -> Tensor | None:
-    return data.get(key, None)
-
-
 class Policy(nn.Module):
     r"""A language-conditioned visuomotor policy in LeRobot's shape.
 
@@ -99,7 +95,7 @@ class Policy(nn.Module):
     # ------------------------------------------------------------------------------------
     def _inputs(self, obs: ObsBatch) -> tuple[Tensor, Tensor | None]:
         ref = reference_view(obs)
-        goal = _field(ref, c.GOAL)
+        goal = ref.get(c.GOAL)
         if goal is None:
             raise ValueError("the batch has no `goal` field ([B, G] instruction embedding)")
         if goal.dim() != 2 or goal.size(-1) != self.goal_dim:
@@ -109,7 +105,7 @@ class Policy(nn.Module):
             )
         proprio = None
         if self.proprio_dim > 0:
-            proprio = _field(ref, c.PROPRIO)
+            proprio = ref.get(c.PROPRIO)
             if proprio is None:
                 raise ValueError(
                     f"the policy uses proprioception ({self.proprio_dim}) but the batch has no "
@@ -133,8 +129,8 @@ class Policy(nn.Module):
     def forward(self, batch: ObsBatch) -> tuple[Tensor, dict[str, Any]]:
         """Training loss and an info dict (``loss/*`` scalars, ``encoding``)."""
         ref = reference_view(batch)
-        actions = _field(ref, c.ACTION)
-        mask = _field(ref, c.ACTION_MASK)
+        actions = ref.get(c.ACTION)
+        mask = ref.get(c.ACTION_MASK)
         if actions is None:
             raise ValueError("the batch has no `action` field ([B, T, Da] action chunks)")
         if actions.dim() != 3 or actions.shape[1:] != (self.chunk, self.action_dim):

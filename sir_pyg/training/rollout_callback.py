@@ -193,6 +193,24 @@ class RolloutEvaluation(pl.Callback):
                 f"{type(pl_module).__name__} has no agent_factory(): RolloutEvaluation needs "
                 "a LightningModule providing a picklable Callable[[], RolloutAgent]"
             )
+        self.last_results = self._rollouts(trainer, pl_module, make(), out)
+        self.last = self.metrics(self.last_results)
+        if self.compare_untrained and self.untrained is None:
+            untrained = getattr(pl_module, "untrained_agent_factory", None)
+            if callable(untrained):
+                base = self._rollouts(
+                    trainer, pl_module, untrained(), out.with_name(UNTRAINED_FILE)
+                )
+                self.untrained = self.metrics(base)
+        if trainer.global_rank == 0:
+            rank_zero_info(self.summary())
+        return self.last_results
+
+    def _rollouts(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, factory: Any, out: Path
+    ) -> RolloutResults:
+        """This rank's share of the episodes with ``factory``'s agent, gathered over the
+        ranks in a fixed order; rank 0 writes ``out`` when there are several ranks."""
         world, rank = max(1, int(trainer.world_size)), int(trainer.global_rank)
         mine = self.seeds[rank::world]
         model = self.model or str(getattr(pl_module, "model_name", type(pl_module).__name__))
@@ -200,7 +218,7 @@ class RolloutEvaluation(pl.Callback):
         if mine:
             shard = out if world == 1 else out.with_name(f"{out.name}.rank{rank}")
             results = run(
-                make(),
+                factory,
                 self.tasks,
                 len(mine),
                 seeds=mine,
@@ -226,33 +244,7 @@ class RolloutEvaluation(pl.Callback):
         gathered.sort(key=lambda r: order.get(r[REC_EPISODE_ID], len(order)))
         if world > 1 and rank == 0:
             write_jsonl(out, gathered)
-        self.last_results = RolloutResults(gathered, out)
-        self.last = self.metrics(self.last_results)
-        if self.compare_untrained and self.untrained is None and out.name != UNTRAINED_FILE:
-            untrained = getattr(pl_module, "untrained_agent_factory", None)
-            if callable(untrained):
-                trained_results = self.last_results
-                base = self._run_untrained(trainer, pl_module, untrained)
-                self.untrained = self.metrics(base)
-                self.last_results = trained_results
-        if rank == 0 and out.name != UNTRAINED_FILE:
-            rank_zero_info(self.summary())
-        return self.last_results
-
-    def _run_untrained(
-        self, trainer: pl.Trainer, pl_module: pl.LightningModule, factory: Any
-    ) -> RolloutResults:
-        """The same episodes with the policy's untrained initialisation (the baseline)."""
-        saved = pl_module.agent_factory
-        try:
-            pl_module.agent_factory = factory
-            keep = self.last, self.compare_untrained
-            self.compare_untrained = False
-            results = self.evaluate(trainer, pl_module, self.out_dir / UNTRAINED_FILE)
-            self.last, self.compare_untrained = keep
-        finally:
-            pl_module.agent_factory = saved
-        return results
+        return RolloutResults(gathered, out)
 
     def summary(self) -> str:
         """Success per task of the last evaluation (and of the untrained policy)."""
