@@ -91,7 +91,7 @@ data:
       tasks: [lift]
       demos_per_task: 20
       workers: 2
-      noise: 0.2  # expert action noise: recovery states (0.0 gave 0/20 successes, 0.2 1/20)
+      noise: 0.2  # DART: executed arm actions get N(0, 0.2²), labels stay the expert's clean ones
     pretrain:
       max_epochs: 2
       batch_size: 128

@@ -36,7 +36,8 @@ class DemoCollection:
         demos_per_task: successful demos per task.
         workers: rendering processes. (default: ``2``)
         seed: base collection seed. (default: ``0``)
-        noise: expert action noise std. (default: ``0.0``)
+        noise: std of the noise added to the executed arm actions; the stored labels are
+            the expert's clean actions (DART-style recovery data). (default: ``0.0``)
         image_size: square image side. (default: ``128``)
         max_steps: control steps per attempt. (default: ``200``)
     """
@@ -185,9 +186,10 @@ class DemoDataModule(L.LightningDataModule):
         """Collect missing demos (``collect``), then pre-train missing encoders
         (``pretrain``); both keep what an earlier, killed run finished."""
         if self.collect is not None:
-            from sir_pyg.envs.collect import existing_slots
+            from sir_pyg.envs.collect import check_collection_settings, existing_slots
 
             col = self.collect
+            check_collection_settings(self.data_path, col.noise)
             tasks = suite_tasks(col.tasks)
             wanted = {(t, i) for t in tasks for i in range(col.demos_per_task)}
             # Opening the file to continue it changes its mtime (and the scene-graph cache

@@ -9,6 +9,14 @@ steps/s):
    ``t``'s observation shows the state action ``t`` was taken in. Only successful episodes
    are kept; a failed attempt is counted and the slot retried with the next attempt's seed
    (at most ``max_attempts`` times).
+
+   ``noise`` > 0 collects DART-style data (Laskey et al., 2017): the env *executes* the
+   expert's action plus Gaussian noise on the arm (position) part, clipped to ``[-1, 1]``,
+   while the file stores the expert's *clean* action at each visited state as the label.
+   The demos thus show how the expert recovers from perturbed states without teaching the
+   policy the noise. Each demo's ``ep_meta`` records ``noise`` and
+   ``action_labels: "expert"``; the executed actions are not stored (the states are, and
+   rendering uses only those).
 2. **Re-render**: every saved state is restored (``reset(seed)`` then ``set_state`` and
    ``observation()``) in ``workers`` processes (``spawn`` context, each with its own
    ``render=True`` env). Results come back to the parent, which alone writes, one complete
@@ -59,6 +67,7 @@ __all__ = [
     "CollectionReport",
     "Episode",
     "TaskCounts",
+    "check_collection_settings",
     "collect",
     "episode_seed",
     "main",
@@ -200,15 +209,24 @@ class CollectionReport:
 # --- phase 1: physics-only expert rollouts -------------------------------------------------
 
 
+#: ``ep_meta["action_labels"]`` of demos whose stored actions are the expert's clean actions
+#: (executed with ``noise`` added when ``noise`` > 0).
+ACTION_LABELS = "expert"
+
+
 class _RecordingEnv:
     """A proxy of a :class:`TabletopTask` that records ``(state, action)`` at every step.
 
     ``reset`` clears the record; ``step`` stores ``get_state()`` (before the action) and the
-    action, then delegates. Everything else is the wrapped env's.
+    action it was given (the label), then executes that action with ``N(0, noise²)`` added
+    to its first three (position) entries, clipped to ``[-1, 1]``. ``reset(seed)`` also
+    re-seeds the noise from ``seed``. Everything else is the wrapped env's.
     """
 
-    def __init__(self, env: TabletopTask) -> None:
+    def __init__(self, env: TabletopTask, noise: float = 0.0) -> None:
         self._env = env
+        self.noise = float(noise)
+        self._rng = np.random.default_rng(0)
         self.actions: list[np.ndarray] = []
         self.states: list[np.ndarray] = []
 
@@ -218,14 +236,19 @@ class _RecordingEnv:
     def reset(self, seed: int | None = None, observe: bool | None = None) -> Observation | None:
         self.actions.clear()
         self.states.clear()
+        self._rng = np.random.default_rng(seed)
         return self._env.reset(seed=seed, observe=observe)
 
     def step(
         self, action: np.ndarray, observe: bool | None = None
     ) -> tuple[Observation | None, float, bool, dict[str, Any]]:
         self.states.append(self._env.get_state().copy())
-        self.actions.append(np.array(action, dtype=np.float64, copy=True))
-        return self._env.step(action, observe=observe)
+        label = np.array(action, dtype=np.float64, copy=True)
+        self.actions.append(label)
+        executed = label.copy()
+        if self.noise:
+            executed[:3] = np.clip(executed[:3] + self._rng.normal(0.0, self.noise, 3), -1, 1)
+        return self._env.step(executed, observe=observe)
 
 
 def _run_slot(
@@ -240,11 +263,10 @@ def _run_slot(
     """Attempts at one slot until one succeeds: ``(episode or None, failed attempts)``."""
     from sir_pyg.envs.experts import run_expert_episode
 
-    rec = _RecordingEnv(env)
+    rec = _RecordingEnv(env, noise)
     for attempt in range(max_attempts):
         s = episode_seed(task, episode, attempt, seed)
-        kw = {"noise": noise} if noise else {}
-        ok = run_expert_episode(cast(TabletopTask, rec), s, max_steps, **kw)
+        ok = run_expert_episode(cast(TabletopTask, rec), s, max_steps)
         if ok and rec.actions:
             return (
                 Episode(task, episode, attempt, s, np.stack(rec.actions), np.stack(rec.states)),
@@ -362,6 +384,32 @@ def _existing(out: Path) -> set[tuple[str, int]]:
     return done
 
 
+def check_collection_settings(out: str | os.PathLike[str], noise: float) -> None:
+    """Refuse a demo file whose demos were collected with other action-noise settings
+    (a missing file passes).
+
+    Raises:
+        ValueError: naming the file, the first mismatching demo and both settings.
+    """
+    if not Path(out).exists():
+        return
+    with DemoReader(out) as reader:
+        for key in reader.demo_keys:
+            raw = reader.episode_meta(key).raw
+            if "collector" not in raw:
+                continue  # not written by this collector: nothing to compare
+            have = float(raw.get("noise", 0.0))
+            # Before DART labelling, noisy demos stored the executed (noisy) actions.
+            labels = raw.get("action_labels", ACTION_LABELS if have == 0 else "executed")
+            if have != noise or labels != ACTION_LABELS:
+                raise ValueError(
+                    f"{out}: demo {key!r} was collected with noise={have} and action labels "
+                    f"{labels!r}; this collection asks for noise={noise} with labels "
+                    f"{ACTION_LABELS!r}. Mixing them would silently change the dataset: use "
+                    "another file, or delete this one to collect it again."
+                )
+
+
 def _progress(total: int, desc: str, enabled: bool) -> Any:
     try:
         from tqdm.auto import tqdm
@@ -401,7 +449,8 @@ def collect(
         workers: rendering processes; ``1`` renders in this process. (default: ``1``)
         cameras: cameras rendered per step. (default: the two fixed agent views)
         image_size: square image side. (default: ``128``)
-        noise: std of the expert's Gaussian action noise. (default: ``0.0``)
+        noise: std of the Gaussian noise added to the executed arm actions (DART-style; the
+            stored labels stay the expert's clean actions). (default: ``0.0``)
         max_steps: control steps per attempt. (default: ``200``)
         progress: tqdm bars on stderr for both phases. (default: ``True``)
         max_attempts: attempts per slot before it is left empty. (default: ``5``)
@@ -439,6 +488,7 @@ def collect(
     env_args = {"env_name": ENV_NAME, "cameras": list(cams), "image_size": image_size}
     # Open (and clean) the file first: it checks env_args and drops half-written demos.
     DemoWriter(path, env_args=env_args, compression=compression).close()
+    check_collection_settings(path, noise)
     done = _existing(path)
     report = CollectionReport(out=path, workers=workers)
     todo: list[tuple[str, int]] = []
@@ -490,6 +540,7 @@ def collect(
                         "seed": ep.seed,
                         "base_seed": seed,
                         "noise": noise,
+                        "action_labels": ACTION_LABELS,
                         "collector": __name__,
                     },
                 )

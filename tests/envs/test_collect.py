@@ -254,3 +254,72 @@ def test_sigkilled_cli_loses_no_finished_demo(tmp_path: Path) -> None:
     assert (report.written, report.skipped) == (3 - n, n)
     with DemoReader(out) as r:
         assert sorted(r.episode_meta(k).raw["episode"] for k in r.demo_keys) == [0, 1, 2]
+
+
+class _FakeEnv:
+    """Stands in for a TabletopTask: counts steps, remembers the executed actions."""
+
+    def __init__(self) -> None:
+        self.executed: list[np.ndarray] = []
+
+    def get_state(self) -> np.ndarray:
+        return np.full(3, float(len(self.executed)))
+
+    def reset(self, seed: int | None = None, observe: bool | None = None) -> None:
+        self.executed.clear()
+
+    def step(
+        self, action: np.ndarray, observe: bool | None = None
+    ) -> tuple[None, float, bool, dict]:
+        self.executed.append(np.array(action))
+        return None, 0.0, False, {"success": False}
+
+
+def test_noisy_collection_executes_noise_but_labels_with_the_expert_action() -> None:
+    env = _FakeEnv()
+    rec = collect_mod._RecordingEnv(env, noise=0.3)  # type: ignore[arg-type]
+    rec.reset(seed=7)
+    labels = [np.array([0.2, -0.1, 0.95, 0.0, 0.0, 0.0, 1.0]) for _ in range(50)]
+    for a in labels:
+        rec.step(a)
+    stored, executed = np.stack(rec.actions), np.stack(env.executed)
+    np.testing.assert_array_equal(stored, np.stack(labels))  # the labels are the clean actions
+    assert not np.allclose(executed[:, :3], stored[:, :3])  # the env got perturbed ones
+    np.testing.assert_array_equal(executed[:, 3:], stored[:, 3:])  # rotation, gripper untouched
+    assert executed.min() >= -1.0 and executed.max() <= 1.0  # clipped (0.95 + noise)
+    assert (executed[:, 2] == 1.0).any()
+    noise = executed[:, :2] - stored[:, :2]
+    assert 0.15 < noise.std() < 0.45  # N(0, 0.3²)
+    # the noise is seeded by the episode seed
+    again = _FakeEnv()
+    rec2 = collect_mod._RecordingEnv(again, noise=0.3)  # type: ignore[arg-type]
+    rec2.reset(seed=7)
+    for a in labels:
+        rec2.step(a)
+    np.testing.assert_array_equal(np.stack(again.executed), executed)
+    # no noise: executes exactly the label
+    plain = _FakeEnv()
+    rec3 = collect_mod._RecordingEnv(plain)  # type: ignore[arg-type]
+    rec3.step(labels[0])
+    np.testing.assert_array_equal(plain.executed[0], labels[0])
+
+
+def test_noisy_demos_are_marked_and_not_mixed_with_other_settings(tmp_path: Path) -> None:
+    pytest.importorskip("robosuite")
+    from sir_pyg.data.hdf5 import DemoReader
+
+    out = tmp_path / "noisy.hdf5"
+    kw: dict[str, Any] = {"cameras": CAMS, "image_size": SIZE, "progress": False}
+    assert collect(out, ["lift_red_cube"], 1, noise=0.2, **kw).written == 1
+    with DemoReader(out) as r:
+        (key,) = r.demo_keys
+        raw = r.episode_meta(key).raw
+        actions = r.actions(key)
+    assert raw["noise"] == 0.2 and raw["action_labels"] == "expert"
+    assert np.abs(actions).max() <= 1.0
+    # the same settings continue the file; other settings are refused, naming file and demo
+    assert collect(out, ["lift_red_cube"], 1, noise=0.2, **kw).tasks["lift_red_cube"].skipped == 1
+    with pytest.raises(ValueError, match=rf"noisy.hdf5: demo '{key}' was collected with noise=0.2"):
+        collect(out, ["lift_red_cube"], 2, noise=0.0, **kw)
+    with DemoReader(out) as r:
+        assert len(r.demo_keys) == 1  # nothing was added
