@@ -75,6 +75,21 @@ def test_one_encoder_call_for_many_frames() -> None:
             assert "x_crop" not in original[cam]  # inputs untouched
 
 
+def test_one_frame_encodes_all_views_in_one_call() -> None:
+    from sir_pyg.data.transforms import ExtractInstances
+
+    frame = ExtractInstances()(synthetic_observation(seed=1, num_objects=3, size=48))
+    assert len(frame) == 2
+    encoder = CountingEncoder(4, size=16)
+    crop = AddCropFeatures(encoder, crop_size=16)
+    out = crop(frame)
+    assert encoder.calls == 1
+    for cam, view in frame.items():  # each view's rows are its own nodes' embeddings
+        alone = crop.transform_view(view.clone(), cam).x_crop
+        torch.testing.assert_close(out[cam].x_crop, alone)
+        assert "x_crop" not in view
+
+
 def test_dataset_batched_build_equals_frame_by_frame(tmp_path: Path) -> None:
     path = tmp_path / "demos.hdf5"
     with DemoWriter(path) as writer:

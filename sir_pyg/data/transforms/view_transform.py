@@ -60,7 +60,7 @@ class EncodedViewTransform(ViewTransform):
     cheap fields on the view copy) and name the output field in :attr:`field`.
     :meth:`forward_many` stacks the inputs of every view of many samples and runs the
     encoder in chunks of :attr:`batch_size`, so encoders run batched over all nodes of many
-    frames; per sample, :meth:`forward` gives the same result.
+    frames; :meth:`forward` (one sample) runs one encoder call over all of its views.
     """
 
     field: str = ""
@@ -84,6 +84,12 @@ class EncodedViewTransform(ViewTransform):
     def transform_view(self, view: Data, camera: str) -> Data:
         view[self.field] = self._encode(self.inputs(view, camera))
         return view
+
+    def forward(self, data: Views) -> Views:
+        if self.encoder is None:  # nothing to batch
+            return super().forward(data)
+        # One encoder call over the nodes of every view (the control-step path).
+        return self.forward_many([data])[0]
 
     def forward_many(self, samples: list[Views]) -> list[Views]:
         copies = [self._copies(sample) for sample in samples]
