@@ -63,6 +63,11 @@ model:
       scorer_layers: 2
       histogram_weight: 0.1
       grounding_weight: 1.0
+      # BCE on the node scores, not the paper's L1 on the node weights: with five
+      # candidate objects the L1 form stalls (56-59 % of graphs keep every relevant node,
+      # the policy then reaches for the wrong object; sir_pyg/nn/instruction_grounding_loss.py).
+      # The paper's form: -c conf/variants/sir_l1.yaml
+      grounding_loss: bce
       shared: true
     head_kwargs:
       width: 128

@@ -13,4 +13,5 @@ model:
       scorer_layers: 2
       histogram_weight: 0.1
       grounding_weight: 1.0
+      grounding_loss: bce
       shared: true

@@ -5,6 +5,7 @@ from sir_pyg.nn.film_decoder import FiLMDecoder
 from sir_pyg.nn.fully_connected import DenseBucket, FullyConnectedLayout, fully_connected_layout
 from sir_pyg.nn.instruction_grounding_loss import (
     InstructionGroundingLoss,
+    instruction_grounding_bce,
     instruction_grounding_loss,
 )
 from sir_pyg.nn.node_mask import (
@@ -42,6 +43,7 @@ __all__ = [
     "dense_gatv2_logits",
     "full_node_mask",
     "fully_connected_layout",
+    "instruction_grounding_bce",
     "instruction_grounding_loss",
     "masked_softmax",
     "random_node_mask",

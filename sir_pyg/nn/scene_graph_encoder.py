@@ -11,7 +11,11 @@ from torch import Tensor, nn
 from sir_pyg import constants as c
 from sir_pyg.nn._validation import check_batch, check_finite, check_shape, tracing
 from sir_pyg.nn.film_decoder import FiLMDecoder
-from sir_pyg.nn.instruction_grounding_loss import instruction_grounding_loss
+from sir_pyg.nn.instruction_grounding_loss import (
+    GROUNDING_LOSSES,
+    instruction_grounding_bce,
+    instruction_grounding_loss,
+)
 from sir_pyg.nn.node_mask import (
     NodeMask,
     NoNodeMask,
@@ -149,6 +153,9 @@ class SceneGraphEncoder(nn.Module):
         dropout (float, optional): Dropout in the GNN blocks and the scorer. (default: ``0``)
         histogram_weight (float, optional): Weight of the soft-histogram loss. (default: ``0.1``)
         grounding_weight (float, optional): Weight of the instruction L1 loss. (default: ``1``)
+        grounding_loss (str, optional): ``"l1"`` on the node weights (paper) or ``"bce"`` on
+            the node scores (:func:`~sir_pyg.nn.instruction_grounding_bce`; trains the
+            selection where the L1 form stalls, see its module). (default: ``"l1"``)
         num_bins (int, optional): Soft-histogram bins. (default: ``10``)
         sigma (float, optional): Soft-histogram kernel width. (default: ``0.05``)
         seed (int, optional): Seed of the ``random`` variant's generator. (default: ``0``)
@@ -178,6 +185,7 @@ class SceneGraphEncoder(nn.Module):
         dropout: float = 0.0,
         histogram_weight: float = c.HISTOGRAM_WEIGHT,
         grounding_weight: float = 1.0,
+        grounding_loss: str = "l1",
         num_bins: int = c.HISTOGRAM_BINS,
         sigma: float = c.HISTOGRAM_SIGMA,
         seed: int = 0,
@@ -185,6 +193,10 @@ class SceneGraphEncoder(nn.Module):
         super().__init__()
         if variant not in _VARIANT_FLAGS:
             raise ValueError(f"`variant` must be one of {c.VARIANTS}, got {variant!r}")
+        if grounding_loss not in GROUNDING_LOSSES:
+            raise ValueError(
+                f"`grounding_loss` must be one of {GROUNDING_LOSSES}, got {grounding_loss!r}"
+            )
         if variant in (c.VARIANT_NAIVE, c.VARIANT_TOPK) and k is None:
             raise ValueError(f"variant {variant!r} keeps a fixed number of nodes: pass `k`")
         if k is not None and k < 1:
@@ -207,6 +219,7 @@ class SceneGraphEncoder(nn.Module):
         self.k = k
         self.histogram_weight = histogram_weight
         self.grounding_weight = grounding_weight
+        self.grounding_loss = grounding_loss
         self.num_bins = num_bins
         self.sigma = sigma
         learned, self.use_histogram, self.use_grounding = _VARIANT_FLAGS[variant]
@@ -321,9 +334,14 @@ class SceneGraphEncoder(nn.Module):
             aux = aux + self.histogram_weight * losses["histogram"]
         if self.use_grounding:
             assert relevant is not None
-            losses["grounding"] = instruction_grounding_loss(
-                node_mask.weight, relevant, batch, num_graphs
-            )
+            if self.grounding_loss == "bce":
+                losses["grounding"] = instruction_grounding_bce(
+                    node_mask.score, relevant, batch, num_graphs
+                )
+            else:
+                losses["grounding"] = instruction_grounding_loss(
+                    node_mask.weight, relevant, batch, num_graphs
+                )
             aux = aux + self.grounding_weight * losses["grounding"]
         return SceneGraphEncoding(embedding, node_embedding, node_mask, losses, aux)
 
@@ -406,5 +424,6 @@ class SceneGraphEncoder(nn.Module):
         return (
             f"{self.__class__.__name__}({self.in_channels}, {self.out_channels}, "
             f"variant={self.variant!r}, k={self.k}, hidden_channels={self.hidden_channels}, "
-            f"layers={len(self.blocks)})"
+            f"layers={len(self.blocks)}"
+            + (f", grounding_loss={self.grounding_loss!r})" if self.use_grounding else ")")
         )

@@ -15,7 +15,10 @@ from torch import Tensor
 from torch_geometric.data import Batch, Data
 
 from sir_pyg import constants as c
-from sir_pyg.nn.instruction_grounding_loss import instruction_grounding_loss
+from sir_pyg.nn.instruction_grounding_loss import (
+    instruction_grounding_bce,
+    instruction_grounding_loss,
+)
 from sir_pyg.nn.scene_graph_encoder import SceneGraphEncoder, SceneGraphEncoding
 from sir_pyg.nn.soft_histogram_loss import soft_histogram_loss
 from sir_pyg.nn.sparse_gatv2 import SparseGATv2
@@ -168,6 +171,19 @@ def test_aux_loss_is_weighted_sum_and_losses_match_the_loss_functions() -> None:
     torch.testing.assert_close(out.losses["grounding"], ground)
     torch.testing.assert_close(out.aux_loss, 0.3 * hist + 2.5 * ground)
     assert out.losses["grounding"] > 0 and out.losses["histogram"] > 0
+
+
+def test_bce_grounding_is_on_the_scores() -> None:
+    b = make_batch([4, 6, 2], seed=2)
+    encoder = make_encoder(c.VARIANT_SIR, grounding_weight=2.0, grounding_loss="bce")
+    out = encoder.forward_data(b)
+    ground = instruction_grounding_bce(out.node_mask.score, b.relevant, b.batch, 3)
+    torch.testing.assert_close(out.losses["grounding"], ground)
+    hist = out.losses["histogram"]
+    torch.testing.assert_close(out.aux_loss, encoder.histogram_weight * hist + 2.0 * ground)
+    assert "grounding_loss='bce'" in repr(encoder)
+    with pytest.raises(ValueError, match=r"`grounding_loss` must be one of \('l1', 'bce'\)"):
+        make_encoder(c.VARIANT_SIR, grounding_loss="mse")
 
 
 # --- 2. removed nodes have no influence --------------------------------------------------------
@@ -558,11 +574,16 @@ def precision(out: SceneGraphEncoding, relevant: Tensor) -> float:
     return float((kept & relevant).sum()) / float(kept.sum())
 
 
-def test_training_grounds_the_kept_nodes() -> None:
+@pytest.mark.parametrize("grounding_loss", ["l1", "bce"])
+def test_training_grounds_the_kept_nodes(grounding_loss: str) -> None:
     gen = torch.Generator().manual_seed(19)
     train, held_out = flagged_batch(32, gen), flagged_batch(32, gen)
     encoder = make_encoder(
-        c.VARIANT_SIR, hidden_channels=32, scorer_hidden_channels=32, out_channels=None
+        c.VARIANT_SIR,
+        hidden_channels=32,
+        scorer_hidden_channels=32,
+        out_channels=None,
+        grounding_loss=grounding_loss,
     )
     with torch.no_grad():
         init = encoder.forward_data(held_out)

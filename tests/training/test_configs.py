@@ -71,7 +71,7 @@ def test_every_experiment_config_is_listed() -> None:
     assert {"variants/sir.yaml", "variants/fc_graph.yaml", "baselines/image.yaml"} <= set(
         EXPERIMENTS
     )
-    assert len(EXPERIMENTS) == 6 + 4 + 6 + 2 + 1
+    assert len(EXPERIMENTS) == 7 + 4 + 6 + 2 + 1
 
 
 @pytest.mark.parametrize("config", ["sir.yaml", *EXPERIMENTS])
