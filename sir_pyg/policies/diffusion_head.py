@@ -58,6 +58,46 @@ class _SigmaEmbedding(nn.Module):
         return self.mlp(torch.cat([angle.cos(), angle.sin()], dim=-1))
 
 
+class _Attention(nn.Module):
+    """Multi-head attention with the parameters (and state-dict keys) of
+    ``nn.MultiheadAttention(width, heads, batch_first=True)``, computed with
+    :func:`~torch.nn.functional.scaled_dot_product_attention`, whose key/value projection
+    of a fixed memory can be computed once (:meth:`project_kv`) and reused — the sampler
+    cross-attends to the same condition memory at every step."""
+
+    def __init__(self, width: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.width, self.heads, self.dropout = width, heads, dropout
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * width, width))
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * width))
+        self.out_proj = nn.Linear(width, width)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def _heads(self, t: Tensor) -> Tensor:  # [B, L, W] -> [B, heads, L, W / heads]
+        return t.unflatten(-1, (self.heads, -1)).transpose(1, 2)
+
+    def project_kv(self, memory: Tensor) -> tuple[Tensor, Tensor]:
+        """Keys and values ``[B, heads, S, W / heads]`` of ``memory [B, S, W]``."""
+        w = self.width
+        kv = F.linear(memory, self.in_proj_weight[w:], self.in_proj_bias[w:])
+        k, v = kv.chunk(2, dim=-1)
+        return self._heads(k), self._heads(v)
+
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        """Self-attention over ``x [B, L, W]``, or attention to the projected ``kv``."""
+        w = self.width
+        if kv is None:
+            q, k, v = F.linear(x, self.in_proj_weight, self.in_proj_bias).chunk(3, dim=-1)
+            k, v = self._heads(k), self._heads(v)
+        else:
+            q = F.linear(x, self.in_proj_weight[:w], self.in_proj_bias[:w])
+            k, v = kv
+        p = self.dropout if self.training else 0.0
+        out = F.scaled_dot_product_attention(self._heads(q), k, v, dropout_p=p)
+        return self.out_proj(out.transpose(1, 2).flatten(-2))
+
+
 class _AdaLNDecoderLayer(nn.Module):
     """Self-attention over action tokens, cross-attention to the condition, MLP; each
     pre-norm modulated (shift, scale, gate) by the noise embedding (AdaLN-Zero)."""
@@ -65,9 +105,9 @@ class _AdaLNDecoderLayer(nn.Module):
     def __init__(self, width: int, heads: int, dropout: float) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(width, elementwise_affine=False)
-        self.self_attn = nn.MultiheadAttention(width, heads, dropout=dropout, batch_first=True)
+        self.self_attn = _Attention(width, heads, dropout)
         self.norm2 = nn.LayerNorm(width)
-        self.cross_attn = nn.MultiheadAttention(width, heads, dropout=dropout, batch_first=True)
+        self.cross_attn = _Attention(width, heads, dropout)
         self.norm3 = nn.LayerNorm(width, elementwise_affine=False)
         self.mlp = nn.Sequential(
             nn.Linear(width, 4 * width), nn.GELU(), nn.Dropout(dropout), nn.Linear(4 * width, width)
@@ -77,12 +117,12 @@ class _AdaLNDecoderLayer(nn.Module):
         nn.init.zeros_(ada.bias)
         self.ada = nn.Sequential(nn.SiLU(), ada)
 
-    def forward(self, h: Tensor, memory: Tensor, emb: Tensor) -> Tensor:
+    def forward(self, h: Tensor, memory_kv: tuple[Tensor, Tensor], emb: Tensor) -> Tensor:
+        """``memory_kv``: ``self.cross_attn.project_kv(memory)``."""
         s1, g1, b1, s2, g2, b2 = self.ada(emb)[:, None].chunk(6, dim=-1)
         x = self.norm1(h) * (1 + s1) + b1
-        h = h + g1 * self.self_attn(x, x, x, need_weights=False)[0]
-        x = self.norm2(h)
-        h = h + self.cross_attn(x, memory, memory, need_weights=False)[0]
+        h = h + g1 * self.self_attn(x)
+        h = h + self.cross_attn(self.norm2(h), memory_kv)
         x = self.norm3(h) * (1 + s2) + b2
         return h + g2 * self.mlp(x)
 
@@ -221,23 +261,41 @@ class DiffusionHead(ActionHead):
         h = self.cond_in(cond) + self.cond_pos[:, : cond.size(1)]
         return self.cond_norm(self.encoder(h))
 
-    def network(self, a_in: Tensor, c_noise: Tensor, memory: Tensor) -> Tensor:
-        """:math:`F_\\theta(c_\\text{in} a; c_\\text{noise})` given the encoded condition."""
+    def memory_kv(self, memory: Tensor) -> list[tuple[Tensor, Tensor]]:
+        """Each decoder layer's cross-attention keys/values of the condition memory."""
+        return [layer.cross_attn.project_kv(memory) for layer in self.decoder]  # type: ignore[union-attr,operator]
+
+    def network(
+        self,
+        a_in: Tensor,
+        c_noise: Tensor,
+        memory: Tensor,
+        memory_kv: list[tuple[Tensor, Tensor]] | None = None,
+    ) -> Tensor:
+        """:math:`F_\\theta(c_\\text{in} a; c_\\text{noise})` given the encoded condition
+        (``memory_kv``: :meth:`memory_kv` of ``memory``, computed here when ``None``)."""
         emb = self.sigma_emb(c_noise)
         h = self.action_in(a_in) + self.action_pos
-        for layer in self.decoder:
-            h = layer(h, memory, emb)
+        kvs = self.memory_kv(memory) if memory_kv is None else memory_kv
+        for layer, kv in zip(self.decoder, kvs):
+            h = layer(h, kv, emb)
         shift, scale = self.out_ada(emb)[:, None].chunk(2, dim=-1)
         return self.action_out(self.out_norm(h) * (1 + scale) + shift)
 
-    def denoise(self, a: Tensor, sigma: Tensor, memory: Tensor) -> Tensor:
+    def denoise(
+        self,
+        a: Tensor,
+        sigma: Tensor,
+        memory: Tensor,
+        memory_kv: list[tuple[Tensor, Tensor]] | None = None,
+    ) -> Tensor:
         """The preconditioned denoiser :math:`D_\\theta(a; \\sigma)` (sigma ``[B]``)."""
         sd2 = self.sigma_data**2
         s = sigma.view(-1, 1, 1)
         c_skip = sd2 / (s**2 + sd2)
         c_out = s * self.sigma_data / (s**2 + sd2).sqrt()
         c_in = 1 / (s**2 + sd2).sqrt()
-        return c_skip * a + c_out * self.network(c_in * a, sigma.log() / 4, memory)
+        return c_skip * a + c_out * self.network(c_in * a, sigma.log() / 4, memory, memory_kv)
 
     def loss(self, cond: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
         if actions.shape[1:] != (self.chunk, self.action_dim):
@@ -267,6 +325,7 @@ class DiffusionHead(ActionHead):
     @torch.no_grad()
     def sample(self, cond: Tensor, generator: Any | None = None) -> Tensor:
         memory = self.encode(cond)
+        kv = self.memory_kv(memory)  # the same for every step
         b = cond.size(0)
         sigmas = exponential_sigmas(self.sampling_steps, self.sigma_max, self.sigma_min)
         sigmas = sigmas.to(cond.device, cond.dtype)
@@ -275,7 +334,7 @@ class DiffusionHead(ActionHead):
         a = a * sigmas[0]
         for i in range(self.sampling_steps):
             s, s_next = sigmas[i], sigmas[i + 1]
-            d = self.denoise(a, s.expand(b), memory)
+            d = self.denoise(a, s.expand(b), memory, kv)
             a = d if s_next == 0 else a + (s_next - s) * (a - d) / s
         return a
 

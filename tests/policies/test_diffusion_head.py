@@ -52,7 +52,7 @@ def test_preconditioning_limits() -> None:
     d = h.denoise(a, torch.full((4,), 1e-6), memory)
     torch.testing.assert_close(d, a, atol=1e-4, rtol=1e-4)
     seen: list[torch.Tensor] = []
-    h.network = lambda a_in, c_noise, mem: (seen.append(a_in), torch.zeros_like(a_in))[1]  # type: ignore[method-assign]
+    h.network = lambda a_in, c_noise, mem, kv=None: (seen.append(a_in), torch.zeros_like(a_in))[1]  # type: ignore[method-assign]
     sigma = torch.full((4,), 3.0)
     big = torch.randn(4000, 5, 3) * math.sqrt(0.5**2 + 9.0)
     h.denoise(big, sigma.repeat(1000), memory.repeat(1000, 1, 1))
@@ -116,3 +116,32 @@ def test_errors() -> None:
     with pytest.raises(ValueError, match="sigma_min < sigma_max"):
         DiffusionHead(16, 3, sigma_min=1.0, sigma_max=0.5)
     assert "DiffusionHead(cond=16" in repr(h)
+
+
+def test_attention_equals_torch_multihead_attention_and_shares_its_state_dict() -> None:
+    from torch import nn
+
+    from sir_pyg.policies.diffusion_head import _Attention
+
+    torch.manual_seed(0)
+    ref = nn.MultiheadAttention(16, 4, batch_first=True).eval()
+    ours = _Attention(16, 4, 0.0).eval()
+    assert set(ours.state_dict()) == set(ref.state_dict())
+    ours.load_state_dict(ref.state_dict())
+    x, memory = torch.randn(3, 10, 16), torch.randn(3, 5, 16)
+    with torch.no_grad():
+        torch.testing.assert_close(ours(x), ref(x, x, x, need_weights=False)[0])
+        cross = ours(x, ours.project_kv(memory))
+        torch.testing.assert_close(cross, ref(x, memory, memory, need_weights=False)[0])
+
+
+def test_sampling_with_cached_memory_projections_equals_recomputing_them() -> None:
+    torch.manual_seed(0)
+    head = DiffusionHead(8, 3, chunk=4, width=16, encoder_layers=1, decoder_layers=2).eval()
+    cond = torch.randn(2, 3, 8)
+    memory = head.encode(cond)
+    a, sigma = torch.randn(2, 4, 3), torch.tensor([0.7, 3.0])
+    with torch.no_grad():
+        torch.testing.assert_close(
+            head.denoise(a, sigma, memory, head.memory_kv(memory)), head.denoise(a, sigma, memory)
+        )
