@@ -51,17 +51,20 @@ def _resolve_encoder(encoder: nn.Module | str | Path) -> nn.Module:
     if isinstance(encoder, nn.Module):
         return encoder.eval().requires_grad_(False)
     from sir_pyg.encoders import load_encoder
+    from sir_pyg.encoders.inference import for_inference
 
-    return load_encoder(encoder)
+    # A loaded checkpoint is ours to optimise: BatchNorms folded, channels-last weights.
+    return for_inference(load_encoder(encoder))
 
 
 class AddCropFeatures(EncodedViewTransform):
     """Adds ``x_crop [N, D]``: :func:`extract_crops` encoded by a frozen encoder.
 
     Args:
-        encoder: an ``nn.Module`` mapping ``[B, 3, S, S]`` to ``[B, D]``, or the path of a
-            checkpoint written by :func:`sir_pyg.encoders.save_encoder` (loaded with
-            ``torch.load(weights_only=True)``).
+        encoder: an ``nn.Module`` mapping ``[B, 3, S, S]`` to ``[B, D]`` (used as given, put
+            in ``eval()`` mode), or the path of a checkpoint written by
+            :func:`sir_pyg.encoders.save_encoder` (loaded with ``torch.load(weights_only=True)``
+            and made an inference copy: :func:`sir_pyg.encoders.inference.for_inference`).
         crop_size: crop side ``S``. (default: ``64``)
         dilation: mask dilation in pixels. (default: ``2``)
     """
@@ -77,7 +80,8 @@ class AddCropFeatures(EncodedViewTransform):
         self.dilation = dilation
 
     def inputs(self, view: Data, camera: str) -> Tensor:
-        return extract_crops(view.rgb, view.mask, self.crop_size, self.dilation)
+        crops = extract_crops(view.rgb, view.mask, self.crop_size, self.dilation)
+        return crops.contiguous(memory_format=torch.channels_last)
 
     def __repr__(self) -> str:
         return (
