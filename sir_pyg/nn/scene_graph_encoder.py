@@ -152,7 +152,7 @@ class SceneGraphEncoder(nn.Module):
         scorer_heads (int, optional): FiLMDecoder heads. (default: ``4``)
         dropout (float, optional): Dropout in the GNN blocks and the scorer. (default: ``0``)
         histogram_weight (float, optional): Weight of the soft-histogram loss. (default: ``0.1``)
-        grounding_weight (float, optional): Weight of the instruction L1 loss. (default: ``1``)
+        grounding_weight (float, optional): Weight of the grounding loss. (default: ``1``)
         grounding_loss (str, optional): ``"l1"`` on the node weights (paper) or ``"bce"`` on
             the node scores (:func:`~sir_pyg.nn.instruction_grounding_bce`; trains the
             selection where the L1 form stalls, see its module). (default: ``"l1"``)
