@@ -51,6 +51,8 @@ import sys
 import time
 import zlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -339,11 +341,24 @@ def _rendered(
         finally:
             renderer.close()
         return
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(
-        min(workers, len(episodes)), initializer=_init_worker, initargs=(tuple(cameras), image_size)
-    ) as pool:
-        yield from pool.imap(_render_job, episodes, chunksize=1)
+    # A ProcessPoolExecutor, not a multiprocessing.Pool: a Pool silently replaces a worker
+    # that dies (e.g. one that cannot re-import the parent's __main__), forever.
+    executor = ProcessPoolExecutor(
+        min(workers, len(episodes)),
+        mp_context=mp.get_context("spawn"),
+        initializer=_init_worker,
+        initargs=(tuple(cameras), image_size),
+    )
+    try:
+        yield from executor.map(_render_job, episodes)
+    except BrokenProcessPool as err:
+        raise RuntimeError(
+            f"a rendering worker process died ({err}); the demos written so far are kept, "
+            "re-run the same collection to continue (with workers=1 the rendering runs in "
+            "this process, where its error shows)"
+        ) from err
+    finally:
+        executor.shutdown(wait=False, cancel_futures=True)
 
 
 # --- driver --------------------------------------------------------------------------------
@@ -462,7 +477,8 @@ def collect(
 
     Raises:
         ValueError: unknown task or camera, or a non-positive count/size.
-        RuntimeError: no headless GL backend.
+        RuntimeError: no headless GL backend, or a rendering worker process died (the
+            demos written before are kept).
     """
     t0 = time.perf_counter()
     names = resolve_tasks(tasks)

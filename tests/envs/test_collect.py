@@ -323,3 +323,22 @@ def test_noisy_demos_are_marked_and_not_mixed_with_other_settings(tmp_path: Path
         collect(out, ["lift_red_cube"], 2, noise=0.0, **kw)
     with DemoReader(out) as r:
         assert len(r.demo_keys) == 1  # nothing was added
+
+
+def test_dying_render_workers_raise_instead_of_respawning(tmp_path: Path) -> None:
+    """Spawned workers cannot re-import a ``python -`` (stdin) main module and die at start;
+    the collection must fail with a clear error, not respawn them forever."""
+    pytest.importorskip("robosuite")
+    import subprocess
+    import sys
+
+    script = (
+        "from sir_pyg.envs.collect import collect\n"
+        f"collect({str(tmp_path / 'd.hdf5')!r}, ['lift_red_cube'], 1, workers=2, "
+        f"cameras={CAMS!r}, image_size={SIZE}, progress=False)\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-"], input=script, capture_output=True, text=True, timeout=240
+    )
+    assert proc.returncode != 0
+    assert "RuntimeError: a rendering worker process died" in proc.stderr
