@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -37,13 +40,16 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=32, help="distinct observations")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
-    from sir_pyg.encoders import PointNetEncoder, ResNet8
+    from sir_pyg.encoders import PointNetEncoder, ResNet8, save_encoder
 
     vocab = LabelVocabulary(
         ["table", "robot", "gripper", "cube"], aliases={f"cube_{i}": "cube" for i in range(9)}
     )
-    crop_encoder = ResNet8(embedding_dim=37).eval()
-    point_encoder = PointNetEncoder(embedding_dim=64).eval()
+    # Checkpoint paths, as the data module and the rollout agent pass them (the transforms
+    # load them as inference copies: sir_pyg.encoders.inference).
+    tmp = Path(tempfile.mkdtemp(prefix="bench_scene_graphs_"))
+    crop_encoder = str(save_encoder(ResNet8(embedding_dim=37), tmp / "crop.pt"))
+    point_encoder = str(save_encoder(PointNetEncoder(embedding_dim=64), tmp / "points.pt"))
     frames = [synthetic_observation(seed=i, num_objects=5, size=128) for i in range(args.frames)]
     results = {}
     for name, (mods, views) in CASES.items():
@@ -63,8 +69,10 @@ def main() -> None:
         rate = count / (time.perf_counter() - start)
         results[name] = {"frames_per_s": rate, "frames": count}
         print(f"{name:>22}: {rate:8.1f} frames/s", flush=True)
+    shutil.rmtree(tmp)
     meta = {
         "command": " ".join(sys.argv),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
         "torch_threads": torch.get_num_threads(),
         "image_size": 128,
         "cameras": 2,
