@@ -40,6 +40,17 @@ __all__ = [
 GROUNDING_LOSSES = ("l1", "bce")
 
 
+def _check_inputs(
+    name: str, values: Tensor, relevant: Tensor, batch: Tensor, num_graphs: int | None
+) -> int:
+    """Validate per-node values in [0, 1], the relevance mask and the batch; return ``B``."""
+    _check_node_values(name, values)
+    if relevant.dtype != torch.bool:
+        raise ValueError(f"`relevant` must be a bool tensor, got {relevant.dtype}")
+    check_shape("relevant", relevant, (values.numel(),))
+    return _resolve_num_graphs(batch, values.numel(), num_graphs)
+
+
 def instruction_grounding_loss(
     weight: Tensor, relevant: Tensor, batch: Tensor, num_graphs: int | None = None
 ) -> Tensor:
@@ -64,11 +75,7 @@ def instruction_grounding_loss(
     Returns:
         Scalar loss tensor (differentiable w.r.t. ``weight``).
     """
-    _check_node_values("weight", weight)
-    if relevant.dtype != torch.bool:
-        raise ValueError(f"`relevant` must be a bool tensor, got {relevant.dtype}")
-    check_shape("relevant", relevant, (weight.numel(),))
-    num_graphs = _resolve_num_graphs(batch, weight.numel(), num_graphs)
+    num_graphs = _check_inputs("weight", weight, relevant, batch, num_graphs)
     error = (weight - relevant.to(weight.dtype)).abs()
     return scatter(error, batch, dim=0, dim_size=num_graphs, reduce="mean").mean()
 
@@ -94,11 +101,7 @@ def instruction_grounding_bce(
         - **input:** score :math:`(N)`, relevant :math:`(N)`, batch :math:`(N)`
         - **output:** scalar :math:`()`
     """
-    _check_node_values("score", score)
-    if relevant.dtype != torch.bool:
-        raise ValueError(f"`relevant` must be a bool tensor, got {relevant.dtype}")
-    check_shape("relevant", relevant, (score.numel(),))
-    num_graphs = _resolve_num_graphs(batch, score.numel(), num_graphs)
+    num_graphs = _check_inputs("score", score, relevant, batch, num_graphs)
     p = score.clamp(1e-6, 1 - 1e-6)
     error = F.binary_cross_entropy(p, relevant.to(p.dtype), reduction="none")
     return scatter(error, batch, dim=0, dim_size=num_graphs, reduce="mean").mean()
