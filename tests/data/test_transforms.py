@@ -14,9 +14,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch_geometric.data import Batch, Data
 from torch_geometric.transforms import Compose
+from torchvision.ops import roi_align
 
 from sir_pyg.data.observation import CameraFrame, Observation, ObservationError
 from sir_pyg.data.scene_graph import validate_scene_graph
@@ -313,6 +315,19 @@ def test_binary_dilation():
     assert binary_dilation(m, 0) is m
 
 
+@pytest.mark.parametrize("pixels", [1, 2, 3])
+def test_binary_dilation_equals_max_pool(pixels: int) -> None:
+    # Reference: a (2p+1) max pool of each mask on its own. Masks touch every border and
+    # each other, so growing across the image edge or into the next mask would show.
+    rng = torch.Generator().manual_seed(pixels)
+    masks = torch.rand(6, 23, 17, generator=rng) > 0.93
+    masks[0, 0, 0] = masks[1, -1, -1] = masks[2, :, 0] = True
+    want = F.max_pool2d(masks.unsqueeze(1).float(), 2 * pixels + 1, 1, pixels).squeeze(1) > 0.5
+    got = binary_dilation(masks, pixels)
+    assert got.dtype == torch.bool and torch.equal(got, want)
+    assert not masks.equal(got)  # the input is not changed in place
+
+
 # --- box and label features -----------------------------------------------------------------
 
 
@@ -589,6 +604,38 @@ def test_extract_crops_border_padding_is_black():
     mask[1, 9:11, 6:26] = True
     crops = extract_crops(rgb, mask, size=64, dilation=0)
     torch.testing.assert_close(crops[0], crops[1], rtol=0, atol=1e-6)
+
+
+def _roi_align_crops(rgb: torch.Tensor, masks: torch.Tensor, size: int, dilation: int):
+    """Reference crops: torchvision's RoIAlign (aligned, 2 × 2 samples per bin) on the
+    masked image with a 1-pixel black frame (RoIAlign clamps samples within a pixel of the
+    border to the edge, so the frame makes the outside black)."""
+    grown = binary_dilation(masks, dilation)
+    image = rgb.permute(2, 0, 1).float() / 255.0
+    masked = F.pad(image.unsqueeze(0) * grown.unsqueeze(1), (1, 1, 1, 1))
+    box = mask_boxes(grown).float() + 1.0
+    centre = (box[:, :2] + box[:, 2:]) / 2
+    half = (box[:, 2:] - box[:, :2]).amax(dim=1, keepdim=True) / 2
+    index = torch.arange(len(masks), dtype=torch.float32).view(-1, 1)
+    rois = torch.cat([index, centre - half, centre + half], 1)
+    return roi_align(masked, rois, output_size=size, sampling_ratio=2, aligned=True)
+
+
+@pytest.mark.parametrize(("size", "dilation"), [(64, 2), (64, 0), (32, 3), (48, 1)])
+def test_extract_crops_equal_roi_align(size: int, dilation: int) -> None:
+    obs = synthetic_observation(seed=3, num_objects=5, size=64)
+    views = ExtractInstances(min_pixels=4)(obs)
+    for view in views.values():
+        want = _roi_align_crops(view.rgb, view.mask, size, dilation)
+        torch.testing.assert_close(
+            extract_crops(view.rgb, view.mask, size, dilation), want, rtol=0, atol=2e-5
+        )
+        # the boxes ExtractInstances stored give the same crops
+        torch.testing.assert_close(
+            extract_crops(view.rgb, view.mask, size, dilation, view.box), want, rtol=0, atol=2e-5
+        )
+    with pytest.raises(ValueError, match="boxes"):
+        extract_crops(view.rgb, view.mask, size, dilation, view.box[:1])
 
 
 def test_extract_crops_no_mask():

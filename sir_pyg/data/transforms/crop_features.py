@@ -8,43 +8,71 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.data import Data
-from torchvision.ops import roi_align
 
 from sir_pyg.data.transforms.box_features import mask_boxes
 from sir_pyg.data.transforms.extract_instances import binary_dilation
 from sir_pyg.data.transforms.view_transform import EncodedViewTransform
 
 
-def extract_crops(rgb: Tensor, masks: Tensor, size: int = 64, dilation: int = 2) -> Tensor:
+def extract_crops(
+    rgb: Tensor,
+    masks: Tensor,
+    size: int = 64,
+    dilation: int = 2,
+    boxes: Tensor | None = None,
+) -> Tensor:
     """Square object crops ``[N, 3, size, size]`` in [0, 1], batched over masks.
 
     Each mask is dilated by ``dilation`` pixels, everything outside it is blacked out, and
     the square around the dilated box (side = the box's longer side, so the aspect ratio is
     kept; parts outside the image are black padding) is resampled to ``size × size``.
 
+    The resampling is RoIAlign's (``torchvision.ops.roi_align`` with ``aligned=True`` and
+    ``sampling_ratio=2``: each output pixel averages 2 × 2 bilinear samples of its bin) on
+    the zero-extended masked image, computed with one
+    :func:`~torch.nn.functional.grid_sample` over all masks; the tests check it against
+    ``roi_align`` itself.
+
     Args:
         rgb: ``[H, W, 3]`` uint8 image, top row first.
-        masks: ``[N, H, W]`` bool, non-empty.
+        masks: ``[N, H, W]`` bool.
         size: output side. (default: ``64``)
         dilation: mask dilation in pixels. (default: ``2``)
+        boxes: the masks' tight boxes ``[N, 4]`` (x0, y0, x1, y1, max exclusive) when
+            known (:class:`~sir_pyg.data.transforms.ExtractInstances` stores them); computed
+            from ``masks`` otherwise. (default: ``None``)
     """
-    n = masks.size(0)
+    n, h, w = masks.shape
     if n == 0:
         return rgb.new_zeros((0, 3, size, size), dtype=torch.float32)
+    if boxes is None:
+        boxes = mask_boxes(masks)
+    elif boxes.shape != (n, 4):
+        raise ValueError(f"`boxes` must be [{n}, 4] like the masks, got {tuple(boxes.shape)}")
     grown = binary_dilation(masks, dilation)
+    # The tight box of a mask dilated by a (2p+1) square is its box grown by p, clipped.
+    limit = torch.tensor([w, h], device=boxes.device)
+    lo = (boxes[:, :2] - dilation).clamp_min(0).float()
+    hi = torch.minimum(boxes[:, 2:] + dilation, limit).float()
     image = rgb.permute(2, 0, 1).float().div_(255.0)  # [3, H, W]
-    # [N, 3, H + 2, W + 2]: a 1-pixel black frame, because roi_align clamps samples within
-    # one pixel outside the image to the edge row/column (the padding would repeat the edge).
-    masked = F.pad(image.unsqueeze(0) * grown.unsqueeze(1), (1, 1, 1, 1))
-    box = mask_boxes(grown).float() + 1.0
-    centre = (box[:, :2] + box[:, 2:]) / 2
-    half = (box[:, 2:] - box[:, :2]).amax(dim=1, keepdim=True) / 2
-    rois = torch.cat(
-        [torch.arange(n, dtype=torch.float32).view(-1, 1), centre - half, centre + half], 1
+    masked = image.unsqueeze(0) * grown.unsqueeze(1)  # [N, 3, H, W]
+    centre = (lo + hi) / 2
+    half = (hi - lo).amax(dim=1, keepdim=True) / 2  # [N, 1]
+    # Sample s of bin j lies at start + (j + (s + 0.5) / 2) · side / size, in pixel
+    # coordinates with pixel centres at integers (RoIAlign's aligned convention).
+    bins = torch.arange(size, dtype=torch.float32, device=rgb.device)
+    sub = torch.tensor([0.25, 0.75], device=rgb.device)
+    frac = (sub[:, None] + bins[None]) / size  # [2, S]
+    pos = (centre - half)[:, None, None] + frac[None, :, :, None] * (2 * half)[:, None, None]
+    # grid_sample's normalised coordinates (align_corners=False): -1 is the image's edge.
+    norm = (2 * pos) / limit.float() - 1  # pos - 0.5 → pixel centres; [N, 2(sub), S, 2(xy)]
+    gx = norm[..., 0].view(n, 1, 2, 1, size).expand(n, 2, 2, size, size)
+    gy = norm[..., 1].view(n, 2, 1, size, 1).expand(n, 2, 2, size, size)
+    grid = torch.stack([gx, gy], dim=-1).view(n, 4 * size, size, 2)  # 4 sub-sample planes
+    samples = F.grid_sample(
+        masked, grid, mode="bilinear", padding_mode="zeros", align_corners=False
     )
-    return roi_align(
-        masked, rois, output_size=size, spatial_scale=1.0, sampling_ratio=2, aligned=True
-    )
+    return samples.view(n, 3, 4, size, size).sum(2).mul_(0.25)
 
 
 def _resolve_encoder(encoder: nn.Module | str | Path) -> nn.Module:
@@ -80,7 +108,8 @@ class AddCropFeatures(EncodedViewTransform):
         self.dilation = dilation
 
     def inputs(self, view: Data, camera: str) -> Tensor:
-        crops = extract_crops(view.rgb, view.mask, self.crop_size, self.dilation)
+        boxes = view.box if "box" in view else None
+        crops = extract_crops(view.rgb, view.mask, self.crop_size, self.dilation, boxes)
         return crops.contiguous(memory_format=torch.channels_last)
 
     def __repr__(self) -> str:
