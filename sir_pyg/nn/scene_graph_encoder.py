@@ -309,6 +309,7 @@ class SceneGraphEncoder(nn.Module):
         edge_attr: Tensor | None = None,
         k: Tensor | None = None,
         relevant: Tensor | None = None,
+        compute_losses: bool = True,
     ) -> SceneGraphEncoding:
         """Encode a batch of scene graphs.
 
@@ -321,29 +322,46 @@ class SceneGraphEncoder(nn.Module):
             k: ``[B]`` long nodes to keep per graph (``sir``; ``random`` without a fixed
                 k). (default: ``None``)
             relevant: ``[N]`` bool instruction-relevant nodes (``sir``). (default: ``None``)
+            compute_losses: ``False`` leaves :attr:`SceneGraphEncoding.losses` empty and
+                ``aux_loss`` 0 (inference; or :meth:`auxiliary_losses` later on parts of
+                the batch). (default: ``True``)
         """
         num_graphs = self._check_inputs(x, edge_index, batch, goal, edge_attr, k, relevant)
         node_mask = self.select(x, batch, goal, k, num_graphs)
         embedding, node_embedding = self.embed(x, edge_index, node_mask, edge_attr)
+        if compute_losses:
+            losses, aux = self.auxiliary_losses(node_mask, relevant)
+        else:
+            losses, aux = {}, x.new_zeros(())
+        return SceneGraphEncoding(embedding, node_embedding, node_mask, losses, aux)
+
+    def auxiliary_losses(
+        self, node_mask: NodeMask, relevant: Tensor | None = None
+    ) -> tuple[dict[str, Tensor], Tensor]:
+        """The variant's auxiliary losses of a node mask: ``(losses by name, weighted sum)``
+        (what :meth:`forward` returns in :attr:`SceneGraphEncoding.losses` and
+        :attr:`~SceneGraphEncoding.aux_loss`)."""
         losses: dict[str, Tensor] = {}
-        aux = x.new_zeros(())
+        aux = node_mask.score.new_zeros(())
+        num_graphs = node_mask.num_graphs
         if self.use_histogram:
             losses["histogram"] = soft_histogram_loss(
-                node_mask.score, batch, self.num_bins, self.sigma, num_graphs
+                node_mask.score, node_mask.batch, self.num_bins, self.sigma, num_graphs
             )
             aux = aux + self.histogram_weight * losses["histogram"]
         if self.use_grounding:
-            assert relevant is not None
+            if relevant is None:
+                raise ValueError("variant 'sir' needs `relevant` ([N] bool) for the L1 guidance")
             if self.grounding_loss == "bce":
                 losses["grounding"] = instruction_grounding_bce(
-                    node_mask.score, relevant, batch, num_graphs
+                    node_mask.score, relevant, node_mask.batch, num_graphs
                 )
             else:
                 losses["grounding"] = instruction_grounding_loss(
-                    node_mask.weight, relevant, batch, num_graphs
+                    node_mask.weight, relevant, node_mask.batch, num_graphs
                 )
             aux = aux + self.grounding_weight * losses["grounding"]
-        return SceneGraphEncoding(embedding, node_embedding, node_mask, losses, aux)
+        return losses, aux
 
     def forward_data(self, data: object) -> SceneGraphEncoding:
         """Encode a PyG ``Data``/``Batch`` with the scene-graph schema (``x``, ``edge_index``,
