@@ -117,9 +117,20 @@ class _AdaLNDecoderLayer(nn.Module):
         nn.init.zeros_(ada.bias)
         self.ada = nn.Sequential(nn.SiLU(), ada)
 
-    def forward(self, h: Tensor, memory_kv: tuple[Tensor, Tensor], emb: Tensor) -> Tensor:
-        """``memory_kv``: ``self.cross_attn.project_kv(memory)``."""
-        s1, g1, b1, s2, g2, b2 = self.ada(emb)[:, None].chunk(6, dim=-1)
+    def forward(
+        self,
+        h: Tensor,
+        memory_kv: tuple[Tensor, Tensor],
+        emb: Tensor | None,
+        modulation: Tensor | None = None,
+    ) -> Tensor:
+        """``memory_kv``: ``self.cross_attn.project_kv(memory)``; ``modulation``:
+        ``self.ada(emb)`` when already computed (the sampler does it for all steps at once)."""
+        if modulation is None:
+            if emb is None:
+                raise ValueError("_AdaLNDecoderLayer needs the noise embedding or its modulation")
+            modulation = self.ada(emb)
+        s1, g1, b1, s2, g2, b2 = modulation[:, None].chunk(6, dim=-1)
         x = self.norm1(h) * (1 + s1) + b1
         h = h + g1 * self.self_attn(x)
         h = h + self.cross_attn(self.norm2(h), memory_kv)
@@ -265,21 +276,30 @@ class DiffusionHead(ActionHead):
         """Each decoder layer's cross-attention keys/values of the condition memory."""
         return [layer.cross_attn.project_kv(memory) for layer in self.decoder]  # type: ignore[union-attr,operator]
 
+    def modulations(self, c_noise: Tensor) -> list[Tensor]:
+        """The noise-level modulations of every decoder layer (``[B, 6·width]`` each) and
+        of the output (``[B, 2·width]``, last) for ``c_noise [B]``; they depend on the
+        noise level only, so the sampler computes those of all its steps in one call."""
+        emb = self.sigma_emb(c_noise)
+        return [layer.ada(emb) for layer in self.decoder] + [self.out_ada(emb)]  # type: ignore[operator]
+
     def network(
         self,
         a_in: Tensor,
         c_noise: Tensor,
         memory: Tensor,
         memory_kv: list[tuple[Tensor, Tensor]] | None = None,
+        modulations: list[Tensor] | None = None,
     ) -> Tensor:
         """:math:`F_\\theta(c_\\text{in} a; c_\\text{noise})` given the encoded condition
-        (``memory_kv``: :meth:`memory_kv` of ``memory``, computed here when ``None``)."""
-        emb = self.sigma_emb(c_noise)
+        (``memory_kv``: :meth:`memory_kv` of ``memory``; ``modulations``:
+        :meth:`modulations` of ``c_noise``; each computed here when ``None``)."""
+        mods = self.modulations(c_noise) if modulations is None else modulations
         h = self.action_in(a_in) + self.action_pos
         kvs = self.memory_kv(memory) if memory_kv is None else memory_kv
-        for layer, kv in zip(self.decoder, kvs):
-            h = layer(h, kv, emb)
-        shift, scale = self.out_ada(emb)[:, None].chunk(2, dim=-1)
+        for layer, kv, mod in zip(self.decoder, kvs, mods):
+            h = layer(h, kv, None, mod)
+        shift, scale = mods[-1][:, None].chunk(2, dim=-1)
         return self.action_out(self.out_norm(h) * (1 + scale) + shift)
 
     def denoise(
@@ -288,14 +308,21 @@ class DiffusionHead(ActionHead):
         sigma: Tensor,
         memory: Tensor,
         memory_kv: list[tuple[Tensor, Tensor]] | None = None,
+        modulations: list[Tensor] | None = None,
     ) -> Tensor:
-        """The preconditioned denoiser :math:`D_\\theta(a; \\sigma)` (sigma ``[B]``)."""
+        """The preconditioned denoiser :math:`D_\\theta(a; \\sigma)` (sigma ``[B]``;
+        ``modulations``: :meth:`modulations` of :math:`c_\\text{noise}(\\sigma)`)."""
         sd2 = self.sigma_data**2
         s = sigma.view(-1, 1, 1)
         c_skip = sd2 / (s**2 + sd2)
         c_out = s * self.sigma_data / (s**2 + sd2).sqrt()
         c_in = 1 / (s**2 + sd2).sqrt()
-        return c_skip * a + c_out * self.network(c_in * a, sigma.log() / 4, memory, memory_kv)
+        f = self.network(c_in * a, self._c_noise(sigma), memory, memory_kv, modulations)
+        return c_skip * a + c_out * f
+
+    @staticmethod
+    def _c_noise(sigma: Tensor) -> Tensor:
+        return sigma.log() / 4
 
     def loss(self, cond: Tensor, actions: Tensor, mask: Tensor) -> Tensor:
         if actions.shape[1:] != (self.chunk, self.action_dim):
@@ -332,9 +359,13 @@ class DiffusionHead(ActionHead):
         shape = (b, self.chunk, self.action_dim)
         a = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype)
         a = a * sigmas[0]
-        for i in range(self.sampling_steps):
+        # The noise levels are fixed: every step's modulations in one batched call.
+        steps = self.sampling_steps
+        per_step = self.modulations(self._c_noise(sigmas[:steps]).repeat_interleave(b))
+        for i in range(steps):
             s, s_next = sigmas[i], sigmas[i + 1]
-            d = self.denoise(a, s.expand(b), memory, kv)
+            mods = [m[i * b : (i + 1) * b] for m in per_step]
+            d = self.denoise(a, s.expand(b), memory, kv, mods)
             a = d if s_next == 0 else a + (s_next - s) * (a - d) / s
         return a
 

@@ -52,7 +52,10 @@ def test_preconditioning_limits() -> None:
     d = h.denoise(a, torch.full((4,), 1e-6), memory)
     torch.testing.assert_close(d, a, atol=1e-4, rtol=1e-4)
     seen: list[torch.Tensor] = []
-    h.network = lambda a_in, c_noise, mem, kv=None: (seen.append(a_in), torch.zeros_like(a_in))[1]  # type: ignore[method-assign]
+    h.network = lambda a_in, c_noise, mem, kv=None, mods=None: (  # type: ignore[method-assign]
+        seen.append(a_in),
+        torch.zeros_like(a_in),
+    )[1]
     sigma = torch.full((4,), 3.0)
     big = torch.randn(4000, 5, 3) * math.sqrt(0.5**2 + 9.0)
     h.denoise(big, sigma.repeat(1000), memory.repeat(1000, 1, 1))
@@ -145,3 +148,30 @@ def test_sampling_with_cached_memory_projections_equals_recomputing_them() -> No
         torch.testing.assert_close(
             head.denoise(a, sigma, memory, head.memory_kv(memory)), head.denoise(a, sigma, memory)
         )
+
+
+def test_sampler_equals_the_euler_steps_written_out() -> None:
+    # Reference: the sampler's ODE steps with the plain denoiser (which computes its own
+    # noise embedding and cross-attention projections); sample() precomputes both.
+    torch.manual_seed(0)
+    h = DiffusionHead(8, 3, chunk=4, width=16, encoder_layers=1, decoder_layers=2).eval()
+    for p in h.parameters():  # AdaLN-Zero starts at zero: make the modulations matter
+        p.data.normal_(0, 0.2)
+    cond = torch.randn(3, 2, 8)
+    got = h.sample(cond, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        memory = h.encode(cond)
+        sigmas = exponential_sigmas(h.sampling_steps, h.sigma_max, h.sigma_min)
+        a = torch.randn(3, 4, 3, generator=torch.Generator().manual_seed(5)) * sigmas[0]
+        for i in range(h.sampling_steps):
+            s, s_next = sigmas[i], sigmas[i + 1]
+            d = h.denoise(a, s.expand(3), memory)
+            a = d if s_next == 0 else a + (s_next - s) * (a - d) / s
+    torch.testing.assert_close(got, a, atol=1e-5, rtol=1e-5)
+    assert got.abs().max() > 0.1  # not a trivial zero output
+    # modulations are per noise level: one row per sample, in order
+    c_noise = torch.tensor([0.3, -1.0])
+    batched = h.modulations(c_noise)
+    for j in range(2):
+        for m, single in zip(batched, h.modulations(c_noise[j : j + 1])):
+            torch.testing.assert_close(m[j : j + 1], single)
