@@ -11,6 +11,7 @@ from torch_geometric.transforms import BaseTransform, Compose
 
 from sir_pyg.data.transforms import edge_feature_dim, node_feature_dim, scene_graph_transform
 from sir_pyg.data.vocabulary import LabelVocabulary
+from sir_pyg.encoders.inference import ENCODER_PRECISIONS, resolve_precision
 
 REPRESENTATIONS = ("graph", "image", "pointcloud", "image_pointcloud")
 
@@ -38,6 +39,10 @@ class SceneGraphConfig:
             (``points [1, P, 6]``) or ``image_pointcloud`` (both).
         cloud_points: points of the baselines' scene point cloud.
         workspace_bounds: ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]`` crop of that cloud.
+        encoder_precision: dtype the frozen node encoders run in, ``"float32"``,
+            ``"bfloat16"`` or ``"auto"`` (bfloat16 where the CPU has native bfloat16
+            units, e.g. AMX: ~3× faster crop features, embeddings within 0.3 %); the
+            cache key uses the resolved dtype, so a cache is never reused across them.
     """
 
     modalities: tuple[str, ...] = ("label", "box")
@@ -56,8 +61,14 @@ class SceneGraphConfig:
     representation: str = "graph"
     cloud_points: int = 1024
     workspace_bounds: tuple[tuple[float, float, float], ...] | None = None
+    encoder_precision: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.encoder_precision not in ENCODER_PRECISIONS:
+            raise ValueError(
+                f"scene_graph.encoder_precision must be one of {ENCODER_PRECISIONS}, "
+                f"got {self.encoder_precision!r}"
+            )
         if self.representation not in REPRESENTATIONS:
             raise ValueError(
                 f"scene_graph.representation must be one of {REPRESENTATIONS}, "
@@ -91,6 +102,7 @@ class SceneGraphConfig:
             min_pixels=self.min_pixels,
             opening=self.opening,
             num_points=self.num_points,
+            encoder_precision=self.encoder_precision,
         )
 
     def uses(self, encoder: str) -> bool:
@@ -138,6 +150,10 @@ class SceneGraphConfig:
     def digest(self) -> str:
         """Hash of the configuration and the contents of the encoder checkpoints it uses."""
         payload = asdict(self)
+        if self.uses("crop_encoder") or self.uses("point_encoder"):
+            payload["encoder_precision"] = str(resolve_precision(self.encoder_precision))
+        else:  # no encoder runs: the setting changes nothing (and old keys stay valid)
+            del payload["encoder_precision"]
         for key in ("crop_encoder", "point_encoder"):
             path = payload[key]
             if path is not None and self.uses(key):

@@ -96,6 +96,27 @@ def test_cache_is_reused_and_rebuilt_on_change(demo_file: Path, monkeypatch) -> 
     assert grown.cache_file != first.cache_file and len(grown) == 5 * STEPS
 
 
+def test_cache_key_follows_the_resolved_encoder_precision(tmp_path: Path) -> None:
+    from sir_pyg.encoders import ResNet8, save_encoder
+    from sir_pyg.encoders.inference import resolve_precision
+
+    crop = str(save_encoder(ResNet8(embedding_dim=4, widths=(8, 8, 8)), tmp_path / "c.pt"))
+
+    def key(mods: tuple[str, ...], precision: str) -> str:
+        cfg = {**CONFIG.__dict__, "modalities": mods, "encoder_precision": precision}
+        cfg.update(crop_encoder=crop, crop_dim=4)
+        return SceneGraphConfig(**cfg).digest()
+
+    with_crop = ("box", "crop")
+    assert key(with_crop, "float32") != key(with_crop, "bfloat16")
+    resolved = "bfloat16" if resolve_precision("auto") is torch.bfloat16 else "float32"
+    assert key(with_crop, "auto") == key(with_crop, resolved)
+    # without an encoder the setting changes nothing (label+box caches keep their keys)
+    assert key(("label", "box"), "float32") == key(("label", "box"), "bfloat16")
+    with pytest.raises(ValueError, match="encoder_precision"):
+        SceneGraphConfig(encoder_precision="fp8")
+
+
 def test_killed_build_leaves_no_loadable_cache(demo_file: Path, monkeypatch) -> None:
     real_save = torch.save
 

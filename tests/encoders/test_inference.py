@@ -10,7 +10,12 @@ from torch import nn
 
 from sir_pyg.data.transforms import AddCropFeatures
 from sir_pyg.encoders import PointNetEncoder, ResNet8, ResNet18Encoder, save_encoder
-from sir_pyg.encoders.inference import fold_batch_norms, for_inference
+from sir_pyg.encoders.inference import (
+    fold_batch_norms,
+    for_inference,
+    native_bfloat16,
+    resolve_precision,
+)
 
 
 def _trained_statistics(model: nn.Module) -> nn.Module:
@@ -68,3 +73,59 @@ def test_crop_transform_optimises_a_loaded_checkpoint_only(tmp_path: Path) -> No
     crops = torch.rand(4, 3, 64, 64)
     with torch.no_grad():
         torch.testing.assert_close(loaded.encoder(crops), encoder(crops), atol=1e-5, rtol=1e-4)
+
+
+def test_resolve_precision() -> None:
+    assert resolve_precision("float32") is torch.float32
+    assert resolve_precision("bfloat16") is torch.bfloat16
+    want = torch.bfloat16 if native_bfloat16() else torch.float32
+    assert resolve_precision("auto") is want
+    caps = torch.cpu.get_capabilities()
+    assert native_bfloat16() == bool(caps.get("amx_bf16") or caps.get("avx512_bf16"))
+    with pytest.raises(ValueError, match="'fp16'"):
+        resolve_precision("fp16")
+    with pytest.raises(ValueError, match="floating-point"):
+        for_inference(ResNet8(), torch.int8)
+
+
+def test_bfloat16_copies_stay_close_to_float32() -> None:
+    torch.manual_seed(0)
+    for encoder, x in (
+        (_trained_statistics(ResNet8()), torch.rand(8, 3, 64, 64)),
+        (PointNetEncoder(embedding_dim=16).eval(), torch.randn(8, 64, 3) * 0.05),
+    ):
+        fast = for_inference(encoder, torch.bfloat16)
+        assert all(p.dtype == torch.bfloat16 for p in fast.parameters())
+        with torch.no_grad():
+            want = encoder(x)
+            got = fast(x.to(torch.bfloat16)).float()
+        rel = float((got - want).norm() / want.norm())
+        assert 0 < rel < 0.02, rel  # rounded (not silently float32), but close
+
+
+def test_crop_transform_precision(tmp_path: Path) -> None:
+    encoder = _trained_statistics(ResNet8(embedding_dim=6, widths=(8, 8, 8)))
+    path = str(save_encoder(encoder, tmp_path / "crop.pt"))
+    views = {"cam": _crop_view()}
+    exact = AddCropFeatures(path)(views)["cam"].x_crop
+    half = AddCropFeatures(path, precision="bfloat16")
+    assert next(half.encoder.parameters()).dtype == torch.bfloat16
+    got = half(views)["cam"].x_crop
+    assert got.dtype == torch.float32 and got.shape == exact.shape
+    assert float((got - exact).norm() / exact.norm()) < 0.02
+    assert not torch.equal(got, exact)
+    with pytest.raises(ValueError, match="precision"):
+        AddCropFeatures(path, precision="half")
+    with pytest.raises(ValueError, match="precision"):
+        AddCropFeatures(encoder, precision="half")  # checked for modules too
+
+
+def _crop_view():  # type: ignore[no-untyped-def]
+    from torch_geometric.data import Data
+
+    gen = torch.Generator().manual_seed(0)
+    rgb = torch.randint(0, 256, (32, 32, 3), dtype=torch.uint8, generator=gen)
+    mask = torch.zeros(2, 32, 32, dtype=torch.bool)
+    mask[0, 4:12, 3:20] = True
+    mask[1, 20:30, 18:28] = True
+    return Data(rgb=rgb, mask=mask, num_nodes=2)

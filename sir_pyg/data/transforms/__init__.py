@@ -47,6 +47,7 @@ def scene_graph_transform(
     min_pixels: int = 10,
     opening: int = 3,
     num_points: int = 256,
+    encoder_precision: str = "float32",
 ) -> Compose:
     """The standard chain: :class:`ExtractInstances` → the modality transforms → a builder.
 
@@ -61,6 +62,9 @@ def scene_graph_transform(
         min_pixels: minimum mask size after cleaning. (default: ``10``)
         opening: opening kernel size. (default: ``3``)
         num_points: points per object for ``points``. (default: ``256``)
+        encoder_precision: dtype of the encoders' inference copies when given as
+            checkpoint paths: ``"float32"``, ``"bfloat16"`` or ``"auto"``
+            (:func:`~sir_pyg.encoders.inference.resolve_precision`). (default: ``"float32"``)
     """
     mods = set(modalities)
     chain: list[BaseTransform] = [ExtractInstances(cameras, min_pixels, opening)]
@@ -73,11 +77,11 @@ def scene_graph_transform(
     if "crop" in mods:
         if crop_encoder is None:
             raise ValueError("the 'crop' modality needs a `crop_encoder`")
-        chain.append(AddCropFeatures(crop_encoder))
+        chain.append(AddCropFeatures(crop_encoder, precision=encoder_precision))
     if "points" in mods:
         if point_encoder is None:
             raise ValueError("the 'points' modality needs a `point_encoder`")
-        chain.append(AddPointFeatures(point_encoder, num_points))
+        chain.append(AddPointFeatures(point_encoder, num_points, precision=encoder_precision))
     if views == "split":
         chain.append(BuildSplitViewGraphs(modalities))
     elif views == "fusion":

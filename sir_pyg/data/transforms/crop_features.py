@@ -75,14 +75,18 @@ def extract_crops(
     return samples.view(n, 3, 4, size, size).sum(2).mul_(0.25)
 
 
-def _resolve_encoder(encoder: nn.Module | str | Path) -> nn.Module:
+def _resolve_encoder(encoder: nn.Module | str | Path, precision: str = "float32") -> nn.Module:
+    from sir_pyg.encoders.inference import resolve_precision
+
+    dtype = resolve_precision(precision)  # checked for modules too: a typo is an error
     if isinstance(encoder, nn.Module):
         return encoder.eval().requires_grad_(False)
     from sir_pyg.encoders import load_encoder
     from sir_pyg.encoders.inference import for_inference
 
-    # A loaded checkpoint is ours to optimise: BatchNorms folded, channels-last weights.
-    return for_inference(load_encoder(encoder))
+    # A loaded checkpoint is ours to optimise: BatchNorms folded, channels-last weights,
+    # the requested precision.
+    return for_inference(load_encoder(encoder), dtype)
 
 
 class AddCropFeatures(EncodedViewTransform):
@@ -95,15 +99,23 @@ class AddCropFeatures(EncodedViewTransform):
             and made an inference copy: :func:`sir_pyg.encoders.inference.for_inference`).
         crop_size: crop side ``S``. (default: ``64``)
         dilation: mask dilation in pixels. (default: ``2``)
+        precision: dtype of a checkpoint's inference copy, ``"float32"``, ``"bfloat16"``
+            or ``"auto"`` (bfloat16 on CPUs with native bfloat16 units:
+            :func:`~sir_pyg.encoders.inference.resolve_precision`); features are float32
+            either way. A module passed in runs as given. (default: ``"float32"``)
     """
 
     requires = ("mask", "rgb")
     field = "x_crop"
 
     def __init__(
-        self, encoder: nn.Module | str | Path, crop_size: int = 64, dilation: int = 2
+        self,
+        encoder: nn.Module | str | Path,
+        crop_size: int = 64,
+        dilation: int = 2,
+        precision: str = "float32",
     ) -> None:
-        self.encoder = _resolve_encoder(encoder)
+        self.encoder = _resolve_encoder(encoder, precision)
         self.crop_size = crop_size
         self.dilation = dilation
 

@@ -55,17 +55,23 @@ class AddPointFeatures(EncodedViewTransform):
             only). (default: ``None``)
         num_points: points sampled per object (with replacement). (default: ``256``)
         seed: sampling seed. (default: ``0``)
+        precision: dtype of a checkpoint's inference copy (as in
+            :class:`~sir_pyg.data.transforms.AddCropFeatures`). (default: ``"float32"``)
     """
 
     requires = ("mask", "depth", "intrinsics", "extrinsics")
     field = "x_points"
 
     def __init__(
-        self, encoder: nn.Module | str | Path | None = None, num_points: int = 256, seed: int = 0
+        self,
+        encoder: nn.Module | str | Path | None = None,
+        num_points: int = 256,
+        seed: int = 0,
+        precision: str = "float32",
     ) -> None:
         if num_points < 1:
             raise ValueError(f"`num_points` must be >= 1, got {num_points}")
-        self.encoder = None if encoder is None else _resolve_encoder(encoder)
+        self.encoder = None if encoder is None else _resolve_encoder(encoder, precision)
         self.num_points = num_points
         self.seed = seed
 

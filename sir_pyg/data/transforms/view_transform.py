@@ -75,10 +75,11 @@ class EncodedViewTransform(ViewTransform):
     def _encode(self, inputs: Tensor) -> Tensor:
         if self.encoder is None:
             raise ValueError(f"{self.__class__.__name__} has no encoder to compute `{self.field}`")
+        dtype = _parameter_dtype(self.encoder)
         if inputs.size(0) == 0:
-            probe = self.encoder(inputs.new_zeros(1, *inputs.shape[1:]))
+            probe = self.encoder(inputs.new_zeros(1, *inputs.shape[1:], dtype=dtype))
             return probe.new_zeros(0, probe.size(1)).float()
-        parts = [self.encoder(chunk).float() for chunk in inputs.split(self.batch_size)]
+        parts = [self.encoder(chunk.to(dtype)).float() for chunk in inputs.split(self.batch_size)]
         return torch.cat(parts)
 
     def transform_view(self, view: Data, camera: str) -> Data:
@@ -102,3 +103,12 @@ class EncodedViewTransform(ViewTransform):
             for view in sample.values():
                 view[self.field] = next(it)
         return copies
+
+
+def _parameter_dtype(module: nn.Module) -> torch.dtype:
+    """The floating dtype of ``module``'s parameters (inputs are cast to it), float32 for
+    a parameter-free module."""
+    for p in module.parameters():
+        if p.is_floating_point():
+            return p.dtype
+    return torch.float32
