@@ -78,10 +78,20 @@ class Row:
     modalities: tuple[str, ...] | None = None  # None: the config's
     latency: bool = False
     train: bool = False
+    compile: bool = False  # PolicyAgent(compile=True): torch.compile of the head's sampler
+    precision: str | None = None  # scene_graph.encoder_precision; None: the config's
 
 
 ROWS: dict[str, Row] = {
     "sir": Row("sir: crop+box, diffusion (default)", latency=True, train=True),
+    "sir+float32": Row(
+        "sir: crop+box, diffusion (default), float32 crop encoder",
+        latency=True,
+        precision="float32",
+    ),
+    "sir+compile": Row(
+        "sir: crop+box, diffusion (default), compiled sampler", latency=True, compile=True
+    ),
     "label+box": Row("sir: label+box, diffusion", modalities=("label", "box"), latency=True),
     "bc_transformer": Row(
         "sir: crop+box, BC-Transformer", head="bc_transformer", latency=True, train=True
@@ -160,6 +170,8 @@ def scene_graph_config(setup: Setup, row: Row) -> SceneGraphConfig:
     sg["crop_encoder"] = setup.crop_encoder
     if row.modalities is not None:
         sg["modalities"] = row.modalities
+    if row.precision is not None:
+        sg["encoder_precision"] = row.precision
     if "label" in sg["modalities"]:
         sg["labels"] = setup.labels
     if "crop" not in sg["modalities"]:
@@ -234,9 +246,12 @@ def measure_latency(setup: Setup, row: Row, steps: int, warmup: int) -> dict[str
 
     sg = scene_graph_config(setup, row)
     module = build_module(setup, row, sg)
-    agent = PolicyAgent(module.policy, sg, setup.text)
+    agent = PolicyAgent(module.policy, sg, setup.text, compile=row.compile)
     frames = setup.observations
-    for i in range(warmup):
+    start = time.perf_counter()
+    agent.plan(frames[0])  # compiles the sampler of a compiled agent
+    first_ms = (time.perf_counter() - start) * 1e3
+    for i in range(1, warmup):
         agent.plan(frames[i % len(frames)])
     # Instance-attribute wrappers: plan() calls self.batch, policy.encode, head.sample.
     stages = {f"transform/{type(s).__name__}": _Timer(s) for s in agent.transform.transforms}
@@ -265,6 +280,8 @@ def measure_latency(setup: Setup, row: Row, steps: int, warmup: int) -> dict[str
         "breakdown_ms": breakdown,
         "chunk_shape": list(chunk.shape),
         "nodes_per_step": float(np.mean(nodes)),
+        "first_step_ms": first_ms,
+        "compiled": agent.compiled,
         "parameters": sum(p.numel() for p in module.parameters()),
     }
 

@@ -56,6 +56,10 @@ class PolicyAgent:
         scene_graph: the data's observation transform settings (from training).
         text_encoder: goal encoder (name or instance; must be the one used in training).
         seed: seed of the action sampler (each :meth:`reset` restarts it). (default: ``0``)
+        compile: compile the action head's sampler with :func:`torch.compile`
+            (:meth:`Policy.compile_for_inference`): about 2× faster sampling on CPU after a
+            one-time compilation (~80 s on 2 cores, seconds with a warm Inductor cache);
+            for long deployments, not short evaluations. (default: ``False``)
     """
 
     def __init__(
@@ -64,8 +68,10 @@ class PolicyAgent:
         scene_graph: SceneGraphConfig,
         text_encoder: TextEncoder | str = "minilm",
         seed: int = 0,
+        compile: bool = False,
     ) -> None:
         self.policy = policy.eval()
+        self.compiled = policy.compile_for_inference() if compile else False
         self.config = scene_graph
         self.transform = scene_graph.build_transform()
         self.text = (
@@ -110,4 +116,7 @@ class PolicyAgent:
         return self.generator if device.type == "cpu" else None
 
     def __repr__(self) -> str:
-        return f"{self.__class__.__name__}(views={self.config.views}, text={self.text.name!r})"
+        return (
+            f"{self.__class__.__name__}(views={self.config.views}, text={self.text.name!r}, "
+            f"compiled={self.compiled})"
+        )

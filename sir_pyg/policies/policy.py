@@ -179,6 +179,16 @@ class Policy(nn.Module):
         """Forget queued actions (call at the start of each episode)."""
         self._queue.clear()
 
+    def compile_for_inference(self, **options: Any) -> bool:
+        """Compile the action head's sampler for inference when the head supports it
+        (:meth:`DiffusionHead.compile_sampler`); returns whether it does. Training is not
+        affected."""
+        compile_sampler = getattr(self.head, "compile_sampler", None)
+        if compile_sampler is None:
+            return False
+        compile_sampler(**options)
+        return True
+
     def extra_repr(self) -> str:
         return (
             f"goal_dim={self.goal_dim}, action_dim={self.action_dim}, chunk={self.chunk}, "

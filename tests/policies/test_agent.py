@@ -77,6 +77,17 @@ def test_plan_on_a_real_observation() -> None:
     np.testing.assert_array_equal(chunk, again)  # reset restarts the sampler's seed
 
 
+def test_compiled_agent_compiles_the_diffusion_sampler_only() -> None:
+    m = module()
+    assert not m.policy.head.compiled  # type: ignore[union-attr]
+    agent = PolicyAgent(m.policy, m.scene_graph, "hashing", compile=True)  # type: ignore[arg-type]
+    assert agent.compiled and m.policy.head.compiled  # type: ignore[union-attr]
+    assert "compiled=True" in repr(agent)
+    bc = PolicyModule(**{**dict(m.hparams), "head": "bc_transformer", "head_kwargs": {}})
+    assert not bc.policy.compile_for_inference()  # nothing to compile: stays eager
+    assert not PolicyAgent(bc.policy, m.scene_graph, "hashing", compile=True).compiled  # type: ignore[arg-type]
+
+
 def test_goal_size_mismatch_is_an_error() -> None:
     m = module()
     with pytest.raises(ValueError, match="gives 384-d goals, the policy expects 64"):

@@ -175,3 +175,44 @@ def test_sampler_equals_the_euler_steps_written_out() -> None:
     for j in range(2):
         for m, single in zip(batched, h.modulations(c_noise[j : j + 1])):
             torch.testing.assert_close(m[j : j + 1], single)
+
+
+def _failing_backend(gm, example_inputs):  # type: ignore[no-untyped-def]
+    raise RuntimeError("no compiler on this machine")
+
+
+def test_compiled_sampler_falls_back_to_eager_with_a_warning() -> None:
+    h = head().eval()
+    cond = torch.randn(2, 3, 16)
+    want = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    assert not h.compiled
+    assert h.compile_sampler(backend=_failing_backend) is h and h.compiled
+    assert "_compiled_sampler" not in h.state_dict()  # not part of the model
+    with pytest.warns(RuntimeWarning, match="compiled sampler failed.*sampling eagerly"):
+        got = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(got, want)
+    assert not h.compiled  # given up once, no warning on every call
+    torch.testing.assert_close(h.sample(cond, generator=torch.Generator().manual_seed(0)), want)
+
+
+@pytest.mark.slow
+def test_compiled_sampler_equals_eager() -> None:
+    h = head(decoder_layers=1).eval()
+    for p in h.parameters():
+        p.data.normal_(0, 0.2)
+    cond = torch.randn(2, 3, 16)
+    want = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    h.compile_sampler()
+    got = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    # the weights are inputs of the compiled graph, not constants: new weights are used
+    with torch.no_grad():
+        h.action_out.bias.add_(1.0)
+        noise = torch.randn(2, 5, 3, generator=torch.Generator().manual_seed(0))
+        eager = h._integrate(cond, noise)
+    changed = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(changed, eager, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(changed, want)
+    # training-mode calls stay eager (and differentiable)
+    h.train()
+    assert h.loss(cond, torch.randn(2, 5, 3), torch.ones(2, 5, dtype=torch.bool)).requires_grad
