@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any
+import weakref
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -201,7 +202,7 @@ class SparseGATv2(GATv2Conv):
         message_passing = self._needs_message_passing()
         layout: FullyConnectedLayout | None = None
         if self.fast_path and isinstance(x, Tensor) and not message_passing:
-            layout = fully_connected_layout(edge_index, x.size(0), self.bucket_multiple)
+            layout = _cached_layout(edge_index, x.size(0), self.bucket_multiple)
 
         if layout is not None:
             self.last_path = "dense"
@@ -618,3 +619,25 @@ def _dense_masked_softmax(logits: Tensor, mask: Tensor) -> Tensor:
     row_max = logits.detach().masked_fill(~k, lowest).amax(dim=2, keepdim=True)
     ex = (logits - row_max).masked_fill(~k, 0.0).exp() * k
     return ex / (ex.sum(dim=2, keepdim=True) + 1e-16)
+
+
+#: The last detected layout: consecutive layers on the same ``edge_index`` (the SIR
+#: encoder's two SparseGATv2 blocks) detect it once. One entry, keyed on the tensor object
+#: (a weak reference), its storage and its in-place version counter.
+_LAST_LAYOUT: list[Any] = [None]
+
+
+def _cached_layout(
+    edge_index: Tensor, num_nodes: int, bucket_multiple: int
+) -> FullyConnectedLayout | None:
+    if tracing():
+        return fully_connected_layout(edge_index, num_nodes, bucket_multiple)
+    key = (edge_index.data_ptr(), edge_index._version, tuple(edge_index.shape), num_nodes)
+    entry = _LAST_LAYOUT[0]
+    if entry is not None:
+        ref, last_key, last_multiple, layout = entry
+        if ref() is edge_index and last_key == key and last_multiple == bucket_multiple:
+            return cast(FullyConnectedLayout | None, layout)
+    layout = fully_connected_layout(edge_index, num_nodes, bucket_multiple)
+    _LAST_LAYOUT[0] = (weakref.ref(edge_index), key, bucket_multiple, layout)
+    return layout

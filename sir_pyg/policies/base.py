@@ -52,7 +52,10 @@ class ObservationEncoding:
 
 
 class ObservationEncoder(nn.Module, abc.ABC):
-    """Base class: ``forward(obs, goal) -> ObservationEncoding``.
+    """Base class: ``forward(obs, goal, losses=True) -> ObservationEncoding``.
+
+    ``losses=False`` (inference) lets an encoder skip its auxiliary losses: the
+    encoding's ``losses`` may then be empty and ``aux_loss`` 0.
 
     Subclasses set :attr:`out_channels` (token width) and :attr:`num_tokens` (``S``
     without goal/proprio tokens) in ``__init__``.
@@ -62,7 +65,7 @@ class ObservationEncoder(nn.Module, abc.ABC):
     num_tokens: int
 
     @abc.abstractmethod
-    def forward(self, obs: ObsBatch, goal: Tensor) -> ObservationEncoding:
+    def forward(self, obs: ObsBatch, goal: Tensor, losses: bool = True) -> ObservationEncoding:
         """Encode a batch of observations given the goals ``[B, G]``."""
 
 

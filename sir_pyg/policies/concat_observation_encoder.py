@@ -64,14 +64,16 @@ class ConcatObservationEncoder(ObservationEncoder):
         self.out_channels = widths[0]
         self.num_tokens = sum(enc.num_tokens for enc in encoders)
 
-    def forward(self, obs: ObsBatch | dict[str, Any], goal: Tensor) -> ObservationEncoding:
+    def forward(
+        self, obs: ObsBatch | dict[str, Any], goal: Tensor, losses: bool = True
+    ) -> ObservationEncoding:
         tokens: list[Tensor] = []
         aux: Tensor | None = None
-        losses: dict[str, Tensor] = {}
+        named: dict[str, Tensor] = {}
         masks: dict[str, NodeMask] = {}
         graphs: dict[str, Batch] = {}
         for i, enc in enumerate(self.encoders):
-            out = enc(obs, goal)
+            out = enc(obs, goal, losses)
             if tokens and out.tokens.shape[0] != tokens[0].shape[0]:
                 raise ValueError(
                     f"encoder {i} ({type(enc).__name__}) gave {out.tokens.shape[0]} samples, "
@@ -79,7 +81,7 @@ class ConcatObservationEncoder(ObservationEncoder):
                 )
             tokens.append(out.tokens)
             aux = out.aux_loss if aux is None else aux + out.aux_loss
-            losses.update({f"{i}/{k}": v for k, v in out.losses.items()})
+            named.update({f"{i}/{k}": v for k, v in out.losses.items()})
             clash = sorted(set(masks) & set(out.node_masks))
             if clash:
                 raise ValueError(f"encoder {i} repeats node-mask views {clash}")
@@ -89,7 +91,7 @@ class ConcatObservationEncoder(ObservationEncoder):
         return ObservationEncoding(
             tokens=torch.cat(tokens, dim=1),
             aux_loss=aux,
-            losses=losses,
+            losses=named,
             node_masks=masks,
             graphs=graphs,
         )

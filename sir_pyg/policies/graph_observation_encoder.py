@@ -103,14 +103,15 @@ class GraphObservationEncoder(ObservationEncoder):
                 f"view {view!r}: variant 'sir' needs `relevant` and `k` in the scene graphs"
             )
 
-    def forward(self, obs: ObsBatch, goal: Tensor) -> ObservationEncoding:
+    def forward(self, obs: ObsBatch, goal: Tensor, losses: bool = True) -> ObservationEncoding:
+        """Tokens, node masks and (``losses=True``) the per-view auxiliary losses."""
         graphs = self._views(obs)
         for view, data in graphs.items():
             self._check_view(view, data)
         outs: dict[str, SceneGraphEncoding] | None = None
         if self.shared and len(graphs) > 1 and _stackable(graphs.values()):
             try:
-                outs = self._forward_stacked(graphs, goal)
+                outs = self._forward_stacked(graphs, goal, losses)
             except ValueError:
                 outs = None  # encoded per view below, for an error that names the view
         if outs is None:
@@ -123,27 +124,28 @@ class GraphObservationEncoder(ObservationEncoder):
                     edge_attr=data.get(c.EDGE_ATTR),
                     k=data.get(c.K),
                     relevant=data.get(c.RELEVANT),
+                    compute_losses=losses,
                 )
                 for view, data in graphs.items()
             }
-        tokens, masks, losses = [], {}, {}
+        tokens, masks, named = [], {}, {}
         aux = goal.new_zeros(())
         for view, out in outs.items():
             tokens.append(out.embedding)
             masks[view] = out.node_mask
             aux = aux + out.aux_loss / len(graphs)
             for name, value in out.losses.items():
-                losses[f"{name}/{view}"] = value
+                named[f"{name}/{view}"] = value
         return ObservationEncoding(
             tokens=torch.stack(tokens, dim=1),
             aux_loss=aux,
-            losses=losses,
+            losses=named,
             node_masks=masks,
             graphs=graphs,
         )
 
     def _forward_stacked(
-        self, graphs: dict[str, Batch], goal: Tensor
+        self, graphs: dict[str, Batch], goal: Tensor, losses: bool = True
     ) -> dict[str, SceneGraphEncoding]:
         """The shared encoder once over the graphs of every view (view-major: graph
         ``v·B + b``), then split back per view; each view's losses are its own, as in
@@ -188,7 +190,10 @@ class GraphObservationEncoder(ObservationEncoder):
                 k=m.k[rows],
                 batch=m.batch[nodes] - v * b,
             )
-            view_losses, view_aux = encoder.auxiliary_losses(mask, data.get(c.RELEVANT))
+            if losses:
+                view_losses, view_aux = encoder.auxiliary_losses(mask, data.get(c.RELEVANT))
+            else:
+                view_losses, view_aux = {}, x.new_zeros(())
             outs[view] = SceneGraphEncoding(
                 out.embedding[rows], out.node_embedding[nodes], mask, view_losses, view_aux
             )

@@ -145,7 +145,10 @@ class ImageObservationEncoder(ObservationEncoder):
         x = image.to(self.mean.dtype) / 255.0
         return (x - self.mean) / self.std
 
-    def forward(self, obs: ObsBatch | dict[str, Any], goal: Tensor) -> ObservationEncoding:
+    def forward(
+        self, obs: ObsBatch | dict[str, Any], goal: Tensor, losses: bool = True
+    ) -> ObservationEncoding:
+        """Tokens of a batch (no auxiliary losses, whatever ``losses`` says)."""
         image = batch_field(obs, c.IMAGE, type(self).__name__)
         check_shape(c.IMAGE, image, (None, self.num_views, 3, None, None))
         if image.dtype != torch.uint8:

@@ -176,7 +176,10 @@ class PointCloudObservationEncoder(ObservationEncoder):
         patch = self.mlp2(torch.cat([f, g], dim=-1)).amax(dim=2)
         return patch, self.pos_mlp(centres), centres
 
-    def forward(self, obs: ObsBatch | dict[str, Any], goal: Tensor) -> ObservationEncoding:
+    def forward(
+        self, obs: ObsBatch | dict[str, Any], goal: Tensor, losses: bool = True
+    ) -> ObservationEncoding:
+        """Tokens of a batch (no auxiliary losses, whatever ``losses`` says)."""
         points = batch_field(obs, c.POINTS, type(self).__name__)
         patch, pos, _ = self.patches(points)
         tokens = patch + pos

@@ -117,10 +117,11 @@ class Policy(nn.Module):
                 )
         return goal, proprio
 
-    def encode(self, obs: ObsBatch) -> tuple[Tensor, ObservationEncoding]:
-        """Condition tokens ``[B, S, D]`` and the encoder's output (node masks, losses)."""
+    def encode(self, obs: ObsBatch, losses: bool = True) -> tuple[Tensor, ObservationEncoding]:
+        """Condition tokens ``[B, S, D]`` and the encoder's output (node masks and, with
+        ``losses``, the auxiliary losses)."""
         goal, proprio = self._inputs(obs)
-        enc = self.encoder(obs, goal)
+        enc = self.encoder(obs, goal, losses)
         parts = [self.goal_token(goal)[:, None], self.obs_token(enc.tokens)]
         if self.proprio_token is not None and proprio is not None:
             parts.append(self.proprio_token(proprio)[:, None])
@@ -163,7 +164,7 @@ class Policy(nn.Module):
         self, obs: ObsBatch, generator: torch.Generator | None = None
     ) -> tuple[Tensor, ObservationEncoding]:
         """Like :meth:`predict_action_chunk`, also returning the encoding (node masks)."""
-        cond, enc = self.encode(obs)
+        cond, enc = self.encode(obs, losses=False)  # inference: no auxiliary losses
         actions = self.normalizer.unnormalize(self.head.sample(cond, generator=generator))
         return actions, enc
 

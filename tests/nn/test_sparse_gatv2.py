@@ -948,3 +948,32 @@ def test_repr() -> None:
     assert "heads=4" in text and "edge_dim=1" in text and "residual=True" in text
     assert repr(SparseGATv2((3, 5), 2)).startswith("SparseGATv2((3, 5), 2,")
     assert "fast_path=False" in repr(SparseGATv2(3, 2, fast_path=False))
+
+
+def test_layout_detected_once_per_edge_index_and_again_after_a_change(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import sir_pyg.nn.sparse_gatv2 as module
+
+    calls: list[int] = []
+
+    def counting(edge_index: Tensor, num_nodes: int, bucket_multiple: int = 4) -> Any:
+        calls.append(num_nodes)
+        return fully_connected_layout(edge_index, num_nodes, bucket_multiple)
+
+    monkeypatch.setattr(module, "fully_connected_layout", counting)
+    monkeypatch.setattr(module, "_LAST_LAYOUT", [None])
+    torch.manual_seed(0)
+    layers = [SparseGATv2(8, 8, heads=2) for _ in range(2)]
+    x = torch.randn(6, 8)
+    src, dst = torch.meshgrid(torch.arange(6), torch.arange(6), indexing="ij")
+    edge_index = torch.stack([src[src != dst], dst[src != dst]])
+    want = [layer(x, edge_index.clone()) for layer in layers]  # fresh tensors: no reuse
+    assert len(calls) == 2
+    calls.clear()
+    got = [layer(x, edge_index) for layer in layers]  # two layers, one detection
+    assert len(calls) == 1 and all(layer.last_path == "dense" for layer in layers)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w)
+    # an in-place change (here: one edge turned into a self loop) is detected again
+    edge_index[1, 0] = edge_index[0, 0]
+    layers[0](x, edge_index)
+    assert len(calls) == 2 and layers[0].last_path == "sparse"

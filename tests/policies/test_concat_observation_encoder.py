@@ -27,7 +27,7 @@ class Constant(ObservationEncoder):
         super().__init__()
         self.value, self.out_channels, self.num_tokens = value, width, tokens
 
-    def forward(self, obs, goal):
+    def forward(self, obs, goal, losses=True):
         b = goal.size(0)
         t = torch.full((b, self.num_tokens, self.out_channels), self.value)
         return ObservationEncoding(t, torch.tensor(self.value), {"l": torch.tensor(1.0)})
