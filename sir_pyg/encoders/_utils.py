@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -43,10 +44,13 @@ def check_images(name: str, images: Tensor, channels: int) -> None:
     check_shape(name, images, (None, channels, None, None))
     if not images.is_floating_point():
         raise ValueError(f"`{name}` must be a floating-point tensor in [0, 1], got {images.dtype}")
-    check_finite(name, images)
     if tracing() or images.numel() == 0:
         return
-    low, high = float(images.min()), float(images.max())
+    # One pass: min and max propagate NaN and show inf, so finite extremes mean all finite.
+    lo, hi = torch.aminmax(images)
+    low, high = float(lo), float(hi)
+    if not (math.isfinite(low) and math.isfinite(high)):
+        check_finite(name, images)  # the message names the count and the first index
     # A small tolerance: interpolation (roi_align, resize) may overshoot [0, 1] by rounding.
     if low < -RANGE_TOLERANCE or high > 1.0 + RANGE_TOLERANCE:
         raise ValueError(

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 from torch_geometric.data import Batch, Data
 
 from sir_pyg import constants as c
@@ -28,8 +29,45 @@ from sir_pyg.text.base import EmbeddingCache
 def collate_sample(sample: dict[str, Data] | Data) -> ObsBatch:
     """A one-sample batch in the layout PyG's ``DataLoader`` produces."""
     if isinstance(sample, dict):
-        return {view: Batch.from_data_list([g]) for view, g in sample.items()}
-    return Batch.from_data_list([sample])
+        return {view: collate_one(g) for view, g in sample.items()}
+    return collate_one(sample)
+
+
+def collate_one(data: Data) -> Batch:
+    """``Batch.from_data_list([data])`` without the general collate's per-attribute work
+    (about 0.8 ms per graph here, a tenth of a control step): for one graph, collating
+    copies each tensor (a leading dimension added where PyG's ``__cat_dim__`` is ``None``
+    or the tensor is 0-d), wraps every other value in a list, and adds ``batch``/``ptr``.
+    The result equals PyG's, slice and increment records included (tested); anything but
+    a plain ``Data`` of tensors, lists and strings goes through PyG's collate."""
+    if type(data) is not Data or not all(
+        isinstance(v, (Tensor, list, str)) for v in data.to_dict().values()
+    ):
+        return Batch.from_data_list([data])
+    out = Batch()
+    slices: dict[str, Tensor] = {}
+    incs: dict[str, Tensor | None] = {}
+    for key, value in data.items():
+        if isinstance(value, Tensor):
+            cat_dim = data.__cat_dim__(key, value)
+            if cat_dim is None or value.dim() == 0:
+                value = value.unsqueeze(0)
+            out[key] = value.clone()
+            slices[key] = torch.tensor([0, value.size(cat_dim or 0)])
+            incs[key] = torch.zeros(1, dtype=torch.long)
+        else:
+            out[key] = [value]
+            slices[key] = torch.tensor([0, 1])
+            incs[key] = None
+    n = data.num_nodes
+    if n is not None:
+        device = data.x.device if isinstance(data.get("x"), Tensor) else None
+        out.batch = torch.zeros(n, dtype=torch.long, device=device)
+        out.ptr = torch.tensor([0, n], device=device)
+    out._num_graphs = 1
+    out._slice_dict = slices
+    out._inc_dict = incs
+    return out
 
 
 def subgraphs(enc: ObservationEncoding, index: int = 0) -> dict[str, ViewSubgraph]:
