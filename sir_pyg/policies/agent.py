@@ -19,6 +19,7 @@ from torch_geometric.data import Batch, Data
 from sir_pyg import constants as c
 from sir_pyg.data.observation import Observation
 from sir_pyg.data.scene_graph_config import SceneGraphConfig
+from sir_pyg.data.transforms.view_transform import EncodedViewTransform
 from sir_pyg.data.window_dataset import with_sample_fields
 from sir_pyg.policies.base import ObsBatch, ObservationEncoding, ViewSubgraph
 from sir_pyg.policies.policy import Policy
@@ -95,9 +96,11 @@ class PolicyAgent:
         text_encoder: goal encoder (name or instance; must be the one used in training).
         seed: seed of the action sampler (each :meth:`reset` restarts it). (default: ``0``)
         compile: compile the action head's sampler with :func:`torch.compile`
-            (:meth:`Policy.compile_for_inference`): about 2× faster sampling on CPU after a
-            one-time compilation (~80 s on 2 cores, seconds with a warm Inductor cache);
-            for long deployments, not short evaluations. (default: ``False``)
+            (:meth:`Policy.compile_for_inference`) and the transform's frozen node encoders
+            (:meth:`~sir_pyg.data.transforms.EncodedViewTransform.compile_encoder`): about
+            2× faster sampling and ~1.5× faster crop features on CPU after a one-time
+            compilation (~80 s on 2 cores, seconds with a warm Inductor cache); for long
+            deployments, not short evaluations. (default: ``False``)
     """
 
     def __init__(
@@ -112,6 +115,10 @@ class PolicyAgent:
         self.compiled = policy.compile_for_inference() if compile else False
         self.config = scene_graph
         self.transform = scene_graph.build_transform()
+        if compile:  # the frozen node encoders of the transform, too
+            for stage in self.transform.transforms:
+                if isinstance(stage, EncodedViewTransform):
+                    stage.compile_encoder()
         self.text = (
             make_text_encoder(text_encoder) if isinstance(text_encoder, str) else text_encoder
         )

@@ -129,3 +129,36 @@ def _crop_view():  # type: ignore[no-untyped-def]
     mask[0, 4:12, 3:20] = True
     mask[1, 20:30, 18:28] = True
     return Data(rgb=rgb, mask=mask, num_nodes=2)
+
+
+def _failing_backend(gm, example_inputs):  # type: ignore[no-untyped-def]
+    raise RuntimeError("no compiler on this machine")
+
+
+def test_compiled_crop_encoder_falls_back_to_eager_with_a_warning(tmp_path: Path) -> None:
+    encoder = _trained_statistics(ResNet8(embedding_dim=6, widths=(8, 8, 8)))
+    path = str(save_encoder(encoder, tmp_path / "crop.pt"))
+    views = {"cam": _crop_view()}
+    want = AddCropFeatures(path)(views)["cam"].x_crop
+    t = AddCropFeatures(path)
+    assert t.compile_encoder(backend=_failing_backend)
+    with pytest.warns(RuntimeWarning, match="compiled encoder failed.*encoding eagerly"):
+        got = t(views)["cam"].x_crop
+    torch.testing.assert_close(got, want)
+    torch.testing.assert_close(t(views)["cam"].x_crop, want)  # no second warning needed
+    from sir_pyg.data.transforms import AddPointFeatures
+
+    assert not AddPointFeatures(None).compile_encoder()  # positions only: nothing to compile
+
+
+@pytest.mark.slow
+def test_compiled_crop_encoder_equals_eager(tmp_path: Path) -> None:
+    encoder = _trained_statistics(ResNet8(embedding_dim=6, widths=(8, 8, 8)))
+    path = str(save_encoder(encoder, tmp_path / "crop.pt"))
+    eager, compiled = AddCropFeatures(path), AddCropFeatures(path)
+    assert compiled.compile_encoder()
+    for n in (3, 9):  # padded to 8 and 16 rows, the padding cut off again
+        crops = torch.rand(n, 3, 64, 64)
+        torch.testing.assert_close(
+            compiled._encode(crops), eager._encode(crops), atol=1e-4, rtol=1e-4
+        )

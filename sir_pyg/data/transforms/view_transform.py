@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import copy
+import warnings
 from abc import abstractmethod
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -79,7 +81,49 @@ class EncodedViewTransform(ViewTransform):
         if inputs.size(0) == 0:
             probe = self.encoder(inputs.new_zeros(1, *inputs.shape[1:], dtype=dtype))
             return probe.new_zeros(0, probe.size(1)).float()
+        compiled = self.__dict__.get("_compiled")
+        if compiled is not None:
+            return self._encode_compiled(compiled, inputs, dtype)
         parts = [self.encoder(chunk.to(dtype)).float() for chunk in inputs.split(self.batch_size)]
+        return torch.cat(parts)
+
+    #: Batch sizes of the compiled encoder are padded up to a multiple of this, so a few
+    #: static-shape graphs cover every node count (each new size compiles once).
+    compile_multiple: int = 8
+
+    def compile_encoder(self, **options: Any) -> bool:
+        """Compile the frozen encoder with :func:`torch.compile` (static shapes, Inductor
+        ``freezing``: weights folded in as constants, fused convolutions) for the control
+        step; returns whether there is an encoder to compile. Batches are padded to a
+        multiple of :attr:`compile_multiple` rows (the padding is cut off again), so node
+        counts from 1 to 8 share one compiled graph. If compiling fails, a
+        ``RuntimeWarning`` is raised once and the encoder runs eagerly. Only for frozen
+        encoders that are not changed afterwards (inference copies)."""
+        if self.encoder is None:
+            return False
+        kwargs: dict[str, Any] = {"dynamic": False, "options": {"freezing": True}, **options}
+        self.__dict__["_compiled"] = torch.compile(self.encoder, **kwargs)
+        return True
+
+    def _encode_compiled(self, compiled: Any, inputs: Tensor, dtype: torch.dtype) -> Tensor:
+        m = self.compile_multiple
+        parts = []
+        try:
+            for chunk in inputs.split(self.batch_size):
+                n = chunk.size(0)
+                x = chunk.to(dtype)
+                if n % m:
+                    x = torch.cat([x, x.new_zeros(m - n % m, *x.shape[1:])])
+                parts.append(compiled(x)[:n].float())
+        except Exception as err:  # no working compiler here: run eagerly from now on
+            warnings.warn(
+                f"{type(self).__name__}: the compiled encoder failed ({type(err).__name__}: "
+                f"{str(err).splitlines()[0][:200]}); encoding eagerly",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+            self.__dict__["_compiled"] = None
+            return self._encode(inputs)
         return torch.cat(parts)
 
     def transform_view(self, view: Data, camera: str) -> Data:
