@@ -81,8 +81,8 @@ def subgraphs(enc: ObservationEncoding, index: int = 0) -> dict[str, ViewSubgrap
         out[view] = ViewSubgraph(
             names=[str(n) for n in names],
             kept=mask.mask[sel].tolist(),
-            score=[round(float(v), 5) for v in mask.score[sel]],
-            weight=[round(float(v), 5) for v in mask.weight[sel]],
+            score=[round(v, 5) for v in mask.score[sel].tolist()],
+            weight=[round(v, 5) for v in mask.weight[sel].tolist()],
         )
     return out
 

@@ -38,6 +38,7 @@ from sir_pyg.data.transforms import (
     box_features,
     edge_feature_dim,
     extract_crops,
+    extract_crops_many,
     mask_boxes,
     node_feature_dim,
     scene_graph_transform,
@@ -955,3 +956,25 @@ def test_builder_missing_a_modality_transform(builder):
         builder(["label", "box"])(views)
     with pytest.raises(ValueError, match="no `x_crop`"):
         builder(["box", "crop"])(views)
+
+
+def test_extract_crops_many_equals_one_image_at_a_time() -> None:
+    obs = synthetic_observation(seed=4, num_objects=5, size=64)
+    views = list(ExtractInstances(min_pixels=4)(obs).values())
+    rgbs, masks = [v.rgb for v in views], [v.mask for v in views]
+    many = extract_crops_many(rgbs, masks, 32, 2, [v.box for v in views])
+    assert [len(m) for m in many] == [len(m) for m in masks]
+    for got, v in zip(many, views):
+        torch.testing.assert_close(got, extract_crops(v.rgb, v.mask, 32, 2), rtol=0, atol=1e-6)
+    # an image with no mask in the middle keeps its place
+    empty = torch.zeros(0, 64, 64, dtype=torch.bool)
+    out = extract_crops_many([rgbs[0], rgbs[1], rgbs[0]], [masks[0], empty, masks[0]], 32, 2)
+    assert out[1].shape == (0, 3, 32, 32)
+    torch.testing.assert_close(out[2], out[0])
+    assert extract_crops_many([], []) == []
+    with pytest.raises(ValueError, match="one mask stack"):
+        extract_crops_many(rgbs, masks[:1])
+    with pytest.raises(ValueError, match="image 1"):
+        extract_crops_many([rgbs[0], rgbs[1][:32]], masks)
+    with pytest.raises(ValueError, match="masks 0"):
+        extract_crops_many(rgbs[:1], [masks[0][:, :32]])

@@ -21,7 +21,11 @@ from sir_pyg.data.transforms.build_graph import (
     edge_feature_dim,
     node_feature_dim,
 )
-from sir_pyg.data.transforms.crop_features import AddCropFeatures, extract_crops
+from sir_pyg.data.transforms.crop_features import (
+    AddCropFeatures,
+    extract_crops,
+    extract_crops_many,
+)
 from sir_pyg.data.transforms.extract_instances import (
     ExtractInstances,
     Views,
@@ -124,6 +128,7 @@ __all__ = [
     "box_features",
     "edge_feature_dim",
     "extract_crops",
+    "extract_crops_many",
     "mask_boxes",
     "node_feature_dim",
     "scene_graph_transform",

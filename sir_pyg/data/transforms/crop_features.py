@@ -42,26 +42,72 @@ def extract_crops(
             known (:class:`~sir_pyg.data.transforms.ExtractInstances` stores them); computed
             from ``masks`` otherwise. (default: ``None``)
     """
-    n, h, w = masks.shape
+    return extract_crops_many([rgb], [masks], size, dilation, [boxes])[0]
+
+
+def extract_crops_many(
+    rgbs: list[Tensor],
+    masks: list[Tensor],
+    size: int = 64,
+    dilation: int = 2,
+    boxes: list[Tensor | None] | None = None,
+) -> list[Tensor]:
+    """:func:`extract_crops` of several images of one size (e.g. the views of a frame)
+    in one resampling call: ``[extract_crops(rgbs[i], masks[i], ...) for i ...]``.
+
+    Args:
+        rgbs: ``[H, W, 3]`` uint8 images, all of one size.
+        masks: per image, ``[N_i, H, W]`` bool.
+        size: output side. (default: ``64``)
+        dilation: mask dilation in pixels. (default: ``2``)
+        boxes: per image, the tight boxes ``[N_i, 4]`` or ``None``. (default: ``None``)
+    """
+    if len(masks) != len(rgbs) or (boxes is not None and len(boxes) != len(rgbs)):
+        raise ValueError(
+            f"need one mask stack (and box set) per image: {len(rgbs)} images, "
+            f"{len(masks)} mask stacks, {None if boxes is None else len(boxes)} box sets"
+        )
+    if not rgbs:
+        return []
+    h, w = rgbs[0].shape[:2]
+    for i, (rgb, m) in enumerate(zip(rgbs, masks)):
+        if rgb.dim() != 3 or tuple(rgb.shape) != (h, w, 3):
+            raise ValueError(f"image {i} is {list(rgb.shape)}; all must be [{h}, {w}, 3]")
+        if m.dim() != 3 or tuple(m.shape[1:]) != (h, w):
+            raise ValueError(f"masks {i} are {list(m.shape)}; they must be [N, {h}, {w}]")
+    counts = [int(m.size(0)) for m in masks]
+    n = sum(counts)
     if n == 0:
-        return rgb.new_zeros((0, 3, size, size), dtype=torch.float32)
-    if boxes is None:
-        boxes = mask_boxes(masks)
-    elif boxes.shape != (n, 4):
-        raise ValueError(f"`boxes` must be [{n}, 4] like the masks, got {tuple(boxes.shape)}")
-    grown = binary_dilation(masks, dilation)
+        return [rgbs[0].new_zeros((0, 3, size, size), dtype=torch.float32) for _ in rgbs]
+    per_image = []
+    for i, m in enumerate(masks):
+        b = None if boxes is None else boxes[i]
+        if b is None:
+            b = mask_boxes(m)
+        elif b.shape != (m.size(0), 4):
+            raise ValueError(
+                f"`boxes` must be [{m.size(0)}, 4] like the masks, got {tuple(b.shape)}"
+            )
+        per_image.append(b)
+    box = torch.cat(per_image)
+    grown = binary_dilation(torch.cat(masks), dilation)
     # The tight box of a mask dilated by a (2p+1) square is its box grown by p, clipped.
-    limit = torch.tensor([w, h], device=boxes.device)
-    lo = (boxes[:, :2] - dilation).clamp_min(0).float()
-    hi = torch.minimum(boxes[:, 2:] + dilation, limit).float()
-    image = rgb.permute(2, 0, 1).float().div_(255.0)  # [3, H, W]
-    masked = image.unsqueeze(0) * grown.unsqueeze(1)  # [N, 3, H, W]
+    limit = torch.tensor([w, h], device=box.device)
+    lo = (box[:, :2] - dilation).clamp_min(0).float()
+    hi = torch.minimum(box[:, 2:] + dilation, limit).float()
+    images = torch.stack(rgbs).permute(0, 3, 1, 2).float().div_(255.0)  # [V, 3, H, W]
+    if len(rgbs) == 1:
+        masked = images * grown.unsqueeze(1)  # [N, 3, H, W]
+    else:
+        which = torch.repeat_interleave(torch.arange(len(rgbs)), torch.tensor(counts))
+        masked = images[which.to(images.device)] * grown.unsqueeze(1)
     centre = (lo + hi) / 2
     half = (hi - lo).amax(dim=1, keepdim=True) / 2  # [N, 1]
     # Sample s of bin j lies at start + (j + (s + 0.5) / 2) · side / size, in pixel
     # coordinates with pixel centres at integers (RoIAlign's aligned convention).
-    bins = torch.arange(size, dtype=torch.float32, device=rgb.device)
-    sub = torch.tensor([0.25, 0.75], device=rgb.device)
+    device = images.device
+    bins = torch.arange(size, dtype=torch.float32, device=device)
+    sub = torch.tensor([0.25, 0.75], device=device)
     frac = (sub[:, None] + bins[None]) / size  # [2, S]
     pos = (centre - half)[:, None, None] + frac[None, :, :, None] * (2 * half)[:, None, None]
     # grid_sample's normalised coordinates (align_corners=False): -1 is the image's edge.
@@ -72,7 +118,8 @@ def extract_crops(
     samples = F.grid_sample(
         masked, grid, mode="bilinear", padding_mode="zeros", align_corners=False
     )
-    return samples.view(n, 3, 4, size, size).sum(2).mul_(0.25)
+    crops = samples.view(n, 3, 4, size, size).sum(2).mul_(0.25)
+    return list(crops.split(counts))
 
 
 def _resolve_encoder(encoder: nn.Module | str | Path, precision: str = "float32") -> nn.Module:
@@ -120,9 +167,21 @@ class AddCropFeatures(EncodedViewTransform):
         self.dilation = dilation
 
     def inputs(self, view: Data, camera: str) -> Tensor:
-        boxes = view.box if "box" in view else None
-        crops = extract_crops(view.rgb, view.mask, self.crop_size, self.dilation, boxes)
-        return crops.contiguous(memory_format=torch.channels_last)
+        return self.inputs_many([(view, camera)])[0]
+
+    def inputs_many(self, views: list[tuple[Data, str]]) -> list[Tensor]:
+        """The crops of several views in one resampling call when their images share a
+        size (:func:`extract_crops_many`), else view by view."""
+        if len({tuple(v.rgb.shape) for v, _ in views}) > 1:
+            return [self.inputs_many([pair])[0] for pair in views]
+        crops = extract_crops_many(
+            [v.rgb for v, _ in views],
+            [v.mask for v, _ in views],
+            self.crop_size,
+            self.dilation,
+            [v.box if "box" in v else None for v, _ in views],
+        )
+        return [c.contiguous(memory_format=torch.channels_last) for c in crops]
 
     def __repr__(self) -> str:
         return (

@@ -73,6 +73,10 @@ class EncodedViewTransform(ViewTransform):
     def inputs(self, view: Data, camera: str) -> Tensor:
         """Encoder inputs ``[N, ...]`` of the view's nodes (may set cheap fields on ``view``)."""
 
+    def inputs_many(self, views: list[tuple[Data, str]]) -> list[Tensor]:
+        """:meth:`inputs` of several ``(view, camera)`` pairs (a subclass may batch them)."""
+        return [self.inputs(view, cam) for view, cam in views]
+
     @torch.no_grad()
     def _encode(self, inputs: Tensor) -> Tensor:
         if self.encoder is None:
@@ -138,7 +142,9 @@ class EncodedViewTransform(ViewTransform):
 
     def forward_many(self, samples: list[Views]) -> list[Views]:
         copies = [self._copies(sample) for sample in samples]
-        stacked = [self.inputs(view, cam) for sample in copies for cam, view in sample.items()]
+        stacked = self.inputs_many(
+            [(view, cam) for sample in copies for cam, view in sample.items()]
+        )
         if not stacked:
             return copies
         features = self._encode(torch.cat(stacked)).split([len(t) for t in stacked])
