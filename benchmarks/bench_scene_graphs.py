@@ -23,6 +23,7 @@ import torch
 from sir_pyg.data.synthetic import synthetic_observation
 from sir_pyg.data.transforms import scene_graph_transform
 from sir_pyg.data.vocabulary import LabelVocabulary
+from sir_pyg.encoders.inference import resolve_precision
 
 RESULTS = Path(__file__).resolve().parent / "results" / "scene_graphs.json"
 CASES = {
@@ -39,6 +40,12 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--frames", type=int, default=32, help="distinct observations")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument(
+        "--precision",
+        default="auto",
+        choices=["auto", "float32", "bfloat16"],
+        help="encoder precision (scene_graph.encoder_precision; the data module's default: auto)",
+    )
     args = parser.parse_args()
     from sir_pyg.encoders import PointNetEncoder, ResNet8, save_encoder
 
@@ -59,6 +66,7 @@ def main() -> None:
             crop_encoder=crop_encoder,
             point_encoder=point_encoder,
             views=views,
+            encoder_precision=args.precision,
         )
         transform(frames[0])  # warm-up
         count, start = 0, time.perf_counter()
@@ -74,6 +82,8 @@ def main() -> None:
         "command": " ".join(sys.argv),
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
         "torch_threads": torch.get_num_threads(),
+        "encoder_precision": args.precision,
+        "encoder_dtype": str(resolve_precision(args.precision)),
         "image_size": 128,
         "cameras": 2,
     }
