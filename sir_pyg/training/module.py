@@ -233,10 +233,15 @@ class PolicyModule(L.LightningModule):
 
 class AgentFactory:
     """Rebuilds a :class:`PolicyModule` from its hyperparameters and weights, and wraps its
-    policy in a :class:`~sir_pyg.policies.agent.PolicyAgent` (picklable)."""
+    policy in a :class:`~sir_pyg.policies.agent.PolicyAgent` (picklable); ``compile``
+    is the agent's (:class:`~sir_pyg.policies.agent.PolicyAgent`)."""
 
     def __init__(
-        self, hparams: dict[str, Any], state_dict: dict[str, Tensor], seed: int = 0
+        self,
+        hparams: dict[str, Any],
+        state_dict: dict[str, Tensor],
+        seed: int = 0,
+        compile: bool = False,
     ) -> None:
         if hparams.get("scene_graph") is None:
             raise ValueError(
@@ -246,6 +251,7 @@ class AgentFactory:
         self.hparams = hparams
         self.state_dict = state_dict
         self.seed = seed
+        self.compile = compile
 
     def module(self) -> PolicyModule:
         module = PolicyModule(**init_hparams(self.hparams))
@@ -257,7 +263,13 @@ class AgentFactory:
 
         module = self.module()
         assert module.scene_graph is not None
-        return PolicyAgent(module.policy, module.scene_graph, module.text_encoder, seed=self.seed)
+        return PolicyAgent(
+            module.policy,
+            module.scene_graph,
+            module.text_encoder,
+            seed=self.seed,
+            compile=getattr(self, "compile", False),  # factories pickled before the option
+        )
 
 
 #: Settings that change the model's parameters or inputs: a checkpoint must agree on them.
@@ -311,9 +323,11 @@ def _tuples(d: dict[str, Any]) -> dict[str, Any]:
     return {k: conv(v) for k, v in d.items()}
 
 
-def load_agent(checkpoint: str, seed: int = 0) -> RolloutAgent:
-    """A rollout agent from a Lightning checkpoint of :class:`PolicyModule`."""
+def load_agent(checkpoint: str, seed: int = 0, compile: bool = False) -> RolloutAgent:
+    """A rollout agent from a Lightning checkpoint of :class:`PolicyModule` (``compile``:
+    :class:`~sir_pyg.policies.agent.PolicyAgent`'s, for deployments: a one-time
+    compilation, then a faster control step)."""
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
     if "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
         raise ValueError(f"{checkpoint}: not a PolicyModule checkpoint (no hyper_parameters)")
-    return AgentFactory(ckpt["hyper_parameters"], ckpt["state_dict"], seed=seed)()
+    return AgentFactory(ckpt["hyper_parameters"], ckpt["state_dict"], seed=seed, compile=compile)()

@@ -72,6 +72,9 @@ def test_fit_then_checkpoint_gives_identical_actions(dm, tmp_path: Path) -> None
     for view, sg in sub_a.items():
         assert len(sg.names) == len(sg.kept) == len(sg.score) == len(sg.weight) > 0
         assert sum(sg.kept) == len(obs.relevant & set(sg.names)), view
+    # A deployment agent compiles its sampler (lazily, at the first plan: not run here).
+    assert load_agent(str(ckpt), compile=True).compiled  # type: ignore[attr-defined]
+    assert not loaded.compiled  # type: ignore[attr-defined]
     # The module also loads with Lightning's own loader, weights_only (plain hparams).
     again = PolicyModule.load_from_checkpoint(str(ckpt), weights_only=True)
     assert again.policy.normalizer.fitted
