@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import math
-import warnings
 from typing import Any
 
 import torch
@@ -12,6 +11,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sir_pyg import constants as c
+from sir_pyg.compile_fallback import warn_compile_failed
 from sir_pyg.policies.base import ActionHead
 
 
@@ -372,12 +372,7 @@ class DiffusionHead(ActionHead):
                 out: Tensor = compiled(cond, noise)
                 return out
             except Exception as err:  # no working compiler here: sample eagerly from now on
-                warnings.warn(
-                    f"DiffusionHead: the compiled sampler failed ({type(err).__name__}: "
-                    f"{str(err).splitlines()[0][:200]}); sampling eagerly",
-                    RuntimeWarning,
-                    stacklevel=2,
-                )
+                warn_compile_failed("DiffusionHead", "sampler", "sampling eagerly", err)
                 self.__dict__["_compiled_sampler"] = None
         return self._integrate(cond, noise)
 

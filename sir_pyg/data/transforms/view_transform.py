@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import warnings
 from abc import abstractmethod
 from typing import Any
 
@@ -12,6 +11,7 @@ from torch import Tensor, nn
 from torch_geometric.data import Data
 from torch_geometric.transforms import BaseTransform
 
+from sir_pyg.compile_fallback import warn_compile_failed
 from sir_pyg.data.transforms.extract_instances import Views
 
 
@@ -120,12 +120,7 @@ class EncodedViewTransform(ViewTransform):
                     x = torch.cat([x, x.new_zeros(m - n % m, *x.shape[1:])])
                 parts.append(compiled(x)[:n].float())
         except Exception as err:  # no working compiler here: run eagerly from now on
-            warnings.warn(
-                f"{type(self).__name__}: the compiled encoder failed ({type(err).__name__}: "
-                f"{str(err).splitlines()[0][:200]}); encoding eagerly",
-                RuntimeWarning,
-                stacklevel=3,
-            )
+            warn_compile_failed(type(self).__name__, "encoder", "encoding eagerly", err)
             self.__dict__["_compiled"] = None
             return self._encode(inputs)
         return torch.cat(parts)
