@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import lightning as L
 import numpy as np
@@ -236,6 +237,15 @@ class DemoDataModule(L.LightningDataModule):
             progress=self.progress,
         )
         rank_zero_info(str(report))
+
+    def __getstate__(self) -> dict[str, Any]:
+        # The Trainer of an earlier fit is not part of the data module: Lightning attaches
+        # the current one in every process, but `ddp_spawn` pickles the module before that,
+        # and an old Trainer drags its finished data loaders' shared-memory batches along
+        # (the spawned processes then fail with "unable to resize file").
+        state = self.__dict__.copy()
+        state["trainer"] = None
+        return state
 
     def setup(self, stage: str | None = None) -> None:
         if self.dataset is not None:

@@ -3,6 +3,7 @@ configs refused), NaN losses stop with a clear message, untrained baseline, DDP.
 
 from __future__ import annotations
 
+import pickle
 import sys
 from pathlib import Path
 
@@ -59,6 +60,11 @@ def test_fit_then_checkpoint_gives_identical_actions(dm, tmp_path: Path) -> None
     t.fit(module, datamodule=dm)
     ckpt = tmp_path / "ckpt" / "last.ckpt"
     assert ckpt.is_file()
+    # Pickling the data module (ddp_spawn does) leaves the finished fit's Trainer behind.
+    assert dm.trainer is t
+    shipped = pickle.loads(pickle.dumps(dm))
+    assert shipped.trainer is None and shipped.views == dm.views
+    assert next(iter(shipped.val_dataloader())) is not None
     obs = tiny_observation(7, 3)
     live = AgentFactory(dict(module.hparams), module.state_dict())()
     loaded = load_agent(str(ckpt))
