@@ -80,6 +80,7 @@ class Row:
     train: bool = False
     compile: bool = False  # PolicyAgent(compile=True): torch.compile of the head's sampler
     precision: str | None = None  # scene_graph.encoder_precision; None: the config's
+    fused_adamw: bool = True  # PolicyModule.build_optimizer's fused AdamW (False: the loop)
 
 
 ROWS: dict[str, Row] = {
@@ -91,6 +92,11 @@ ROWS: dict[str, Row] = {
     ),
     "sir+compile": Row(
         "sir: crop+box, diffusion (default), compiled sampler", latency=True, compile=True
+    ),
+    "sir+adamw_loop": Row(
+        "sir: crop+box, diffusion (default), per-tensor AdamW loop",
+        train=True,
+        fused_adamw=False,
     ),
     "label+box": Row("sir: label+box, diffusion", modalities=("label", "box"), latency=True),
     "bc_transformer": Row(
@@ -359,9 +365,10 @@ def measure_training(setup: Setup, row: Row, seconds: float, size: int) -> dict[
     sg = scene_graph_config(setup, row)
     module = build_module(setup, row, sg).train()
     batch = training_batch(setup, row, sg, size)
-    hp: Any = module.hparams
     params = [p for p in module.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=hp.lr, weight_decay=hp.weight_decay)
+    opt = module.build_optimizer()  # the training job's optimizer (fused AdamW)
+    if not row.fused_adamw:  # PyTorch's default on CPU, for the ratio
+        opt = torch.optim.AdamW(params, **{k: opt.defaults[k] for k in ("lr", "weight_decay")})
 
     def step() -> float:
         loss, _ = module.policy(batch)

@@ -143,6 +143,37 @@ def test_model_names() -> None:
     assert bc.model_name == "sir+bc"
 
 
+def test_optimizer_is_fused_adamw_and_steps_like_the_per_tensor_loop(dm, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    torch.manual_seed(0)
+    module = tiny_module(dm)
+    t = trainer(tmp_path, 1, max_steps=1, gradient_clip_val=1.0)
+    t.fit(module, datamodule=dm)
+    opt = t.optimizers[0]
+    assert isinstance(opt, torch.optim.AdamW) and opt.defaults["fused"] is True
+    # Under Lightning's mixed precision, which refuses gradient clipping with a fused
+    # optimizer, the per-tensor loop is kept (this fit would raise otherwise).
+    t16 = trainer(tmp_path / "bf16", 1, max_steps=1, gradient_clip_val=1.0, precision="bf16-mixed")
+    t16.fit(tiny_module(dm), datamodule=dm)
+    assert not t16.optimizers[0].defaults["fused"]
+    # The fused update equals PyTorch's reference loop on the same gradients.
+    params = [p for p in module.parameters() if p.requires_grad]
+    start = [p.detach().clone() for p in params]
+    ref = [p.detach().clone().requires_grad_(True) for p in params]
+    gen = torch.Generator().manual_seed(1)
+    for a, b in zip(params, ref):
+        a.grad = torch.randn(a.shape, generator=gen)
+        b.grad = a.grad.clone()
+    hp = {k: opt.defaults[k] for k in ("lr", "betas", "eps", "weight_decay")}
+    fused = torch.optim.AdamW(params, **hp, fused=True)
+    loop = torch.optim.AdamW(ref, **hp, foreach=False)
+    for _ in range(3):
+        fused.step()
+        loop.step()
+    for a, b in zip(params, ref):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert all(not torch.equal(a, s0) for a, s0 in zip(params, start))
+
+
 @pytest.mark.slow
 def test_ddp_two_cpu_processes(dm, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """Lightning's DDP plumbing with two CPU processes (gloo): unchanged module code."""
