@@ -168,13 +168,16 @@ def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid
     if int(seg.min(initial=0)) < 0:
         _fail(where, f"`segmentation` has negative ids, min {int(seg.min())}")
     top = int(seg.max(initial=0))
-    lut = np.zeros(max(top, int(known.max(initial=0))) + 1, dtype=bool)
-    lut[0] = True
-    lut[known] = True
-    unknown = ~lut[seg]
-    if unknown.any():
-        bad = np.unique(seg[unknown])[:10].tolist()
-        _fail(where, f"`segmentation` ids {bad} are missing from `id_to_name`")
+    # `known` is sorted, unique and > 0: it holds every id 1..top iff known[top - 1] == top
+    # (the usual case, contiguous ids), and then no pixel needs looking up.
+    if top > 0 and not (top <= known.size and int(known[top - 1]) == top):
+        lut = np.zeros(max(top, int(known.max(initial=0))) + 1, dtype=bool)
+        lut[0] = True
+        lut[known] = True
+        unknown = ~lut[seg]
+        if unknown.any():
+            bad = np.unique(seg[unknown])[:10].tolist()
+            _fail(where, f"`segmentation` ids {bad} are missing from `id_to_name`")
     k = np.asarray(f.intrinsics)
     if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
         _fail(

@@ -149,6 +149,28 @@ def test_segmentation_ids_missing_from_id_to_name(obs):
     )
 
 
+def test_segmentation_id_in_a_gap_of_id_to_name(obs):
+    # When ids 1..max are all known the per-pixel lookup is skipped; an id missing below
+    # the largest known one must still be found.
+    gap = next(k for k, v in sorted(obs.id_to_name.items()) if v not in obs.relevant)
+    assert gap < max(obs.id_to_name)
+    table = {k: v for k, v in obs.id_to_name.items() if k != gap}
+    frames = {}
+    for cam, f in obs.cameras.items():
+        seg = f.segmentation.copy()
+        seg[seg == gap] = 0
+        frames[cam] = replace(f, segmentation=seg)
+    good = replace(obs, cameras=frames, id_to_name=table)
+    assert validate_observation(good) is good
+    seg = frames["right"].segmentation.copy()
+    seg[3, 3] = gap
+    expect(
+        with_frame(good, "right", segmentation=seg),
+        "right",
+        f"`segmentation` ids [{gap}] are missing from `id_to_name`",
+    )
+
+
 # --- intrinsics / extrinsics ----------------------------------------------------------------
 
 

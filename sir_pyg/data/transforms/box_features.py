@@ -24,13 +24,17 @@ def mask_boxes(masks: Tensor) -> Tensor:
     return torch.stack([x0, y0, x1, y1], dim=1).view(n, 4)
 
 
+#: Columns of the normalised (x0, y0, x1, y1) box that make the four corners.
+_CORNERS = torch.tensor([0, 1, 2, 1, 0, 3, 2, 3])
+
+
 def box_features(boxes: Tensor, height: int, width: int) -> Tensor:
     """``[N, 10]`` float32: corners (x0,y0), (x1,y0), (x0,y1), (x1,y1) and the centre,
     each divided by (W, H) so values lie in [0, 1]."""
-    b = boxes.float()
-    x0, y0, x1, y1 = (b[:, i] / (width if i % 2 == 0 else height) for i in range(4))
-    cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-    return torch.stack([x0, y0, x1, y0, x0, y1, x1, y1, cx, cy], dim=1)
+    scale = torch.tensor([width, height, width, height], dtype=torch.float32)
+    b = boxes.float() / scale.to(boxes.device)
+    centre = (b[:, :2] + b[:, 2:]) / 2
+    return torch.cat([b[:, _CORNERS.to(boxes.device)], centre], dim=1)
 
 
 class AddBoxFeatures(ViewTransform):

@@ -155,17 +155,19 @@ class ExtractInstances(BaseTransform):
         x1, y1; max exclusive), vectorised over instances."""
         h, w = seg.shape
         opened = self._open_labels(seg)
-        flat = opened.astype(np.intp, copy=False).ravel()  # validated: ids >= 0
+        flat = opened.ravel()  # validated: ids >= 0
+        if not np.can_cast(flat.dtype, np.intp):  # float32 work image (ids >= 2**16), uint64
+            flat = flat.astype(np.intp)
         counts = np.bincount(flat)
         counts[0] = 0
         ids = np.flatnonzero(counts >= self.min_pixels).astype(np.int64)
         if ids.size == 0:
             return np.zeros((0, h, w), bool), ids, np.zeros((0, 4), np.int64)
-        masks = opened[None] == ids.reshape(-1, 1, 1).astype(opened.dtype)
-        in_row, in_col = masks.any(axis=2), masks.any(axis=1)  # [N, H], [N, W]
-        y0, y1 = in_row.argmax(1), h - in_row[:, ::-1].argmax(1)
-        x0, x1 = in_col.argmax(1), w - in_col[:, ::-1].argmax(1)
-        return masks, ids, np.stack([x0, y0, x1, y1], axis=1).astype(np.int64)
+        masks = opened[None] == ids.astype(opened.dtype)[:, None, None]
+        # One C call per mask is cheaper here than reductions over the [N, H, W] stack.
+        boxes = np.array([cv2.boundingRect(m) for m in masks.view(np.uint8)], dtype=np.int64)
+        boxes[:, 2:] += boxes[:, :2]  # (x, y, w, h) -> (x0, y0, x1, y1), max exclusive
+        return masks, ids, boxes
 
     def __repr__(self) -> str:
         return (

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch_geometric.data import Data
 
 from sir_pyg import constants as c
@@ -23,6 +22,7 @@ class AddLabelFeatures(ViewTransform):
 
     def __init__(self, vocabulary: LabelVocabulary) -> None:
         self.vocabulary = vocabulary
+        self._one_hot = torch.eye(len(vocabulary))  # rows indexed by label (a copy each time)
 
     def transform_view(self, view: Data, camera: str) -> Data:
         try:
@@ -30,7 +30,7 @@ class AddLabelFeatures(ViewTransform):
         except KeyError as err:
             raise ValueError(f"camera {camera!r}: {err.args[0]}") from None
         view[c.LABEL] = label
-        view.x_label = F.one_hot(label, len(self.vocabulary)).float().view(-1, len(self.vocabulary))
+        view.x_label = self._one_hot[label]
         return view
 
     def __repr__(self) -> str:
