@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import os
 from collections.abc import Sequence
@@ -239,14 +240,25 @@ class DemoWindowDataset(Dataset):
         self._storage = {
             cam: (Data.from_dict(s["data"]), s["slices"]) for cam, s in payload["storage"].items()
         }
+        n = int(self.demo_of_sample.numel())
+        # Separated samples, filled on first access (as PyG's InMemoryDataset does): they
+        # hold views of the storage, so the cache costs only the Data objects, and later
+        # epochs skip `separate` (≈ 0.5 ms per sample and view on 2 cores).
+        self._separated: dict[str, list[Data | None]] = {cam: [None] * n for cam in self._storage}
 
     # ------------------------------------------------------------------------------------
     def __len__(self) -> int:
         return int(self.demo_of_sample.numel())
 
     def get_view(self, camera: str, idx: int) -> Data:
-        data, slices = self._storage[camera]
-        return separate(Data, data, idx, slices, decrement=False)
+        """Sample ``idx`` of one view: a shallow copy (setting fields on it never touches
+        the dataset)."""
+        cached = self._separated[camera]
+        view = cached[idx]
+        if view is None:
+            data, slices = self._storage[camera]
+            view = cached[idx] = separate(Data, data, idx, slices, decrement=False)
+        return copy.copy(view)
 
     def __getitem__(self, idx: int) -> Sample:
         if not 0 <= idx < len(self):

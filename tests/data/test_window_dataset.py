@@ -77,6 +77,26 @@ def test_windows_hold_the_graph_actions_and_goal(demo_file: Path) -> None:
                 assert g.x.shape[1] == CONFIG.node_dim and g.edge_attr.shape[1] == CONFIG.edge_dim
 
 
+def test_repeated_access_gives_equal_fresh_copies(demo_file: Path) -> None:
+    from torch_geometric.data import Data
+    from torch_geometric.data.separate import separate
+
+    ds = make(demo_file, chunk=5)
+    first = ds[3]
+    data, slices = ds._storage["left"]
+    reference = separate(Data, data, 3, slices, decrement=False)
+    first["left"].x = torch.zeros(1)  # setting a field on a sample ...
+    first["left"].extra = 1
+    again = ds[3]  # ... never reaches the dataset
+    assert again["left"] is not first["left"]
+    assert set(again["left"].keys()) == set(reference.keys())
+    for key in reference.keys():  # noqa: SIM118 (iterating a Data yields (key, value) pairs)
+        want, got = reference[key], again["left"][key]
+        assert torch.equal(want, got) if isinstance(want, torch.Tensor) else want == got
+    data, slices = ds._storage["right"]
+    assert torch.equal(ds[4]["right"].x, separate(Data, data, 4, slices, decrement=False).x)
+
+
 def test_cache_is_reused_and_rebuilt_on_change(demo_file: Path, monkeypatch) -> None:
     first = make(demo_file)
     assert first.cache_file.is_file()
