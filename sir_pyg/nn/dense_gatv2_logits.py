@@ -18,8 +18,12 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-#: Elements of the ``[g, n, n, H, C]`` pre-activation per chunk (4 MiB of float32).
-CHUNK_ELEMENTS = 1 << 20
+#: Elements of the ``[g, n, n, H, C]`` pre-activation per chunk (2 MiB of float32: a chunk
+#: and its temporaries stay near a core's L2 cache; smaller chunks pay per-chunk overhead).
+#: Forward + backward over 128 graphs of 8 nodes, 4 heads x 128 channels, 2 threads: 1.09x
+#: faster than 4 MiB chunks; for batches of 64-256 graphs of 8-32 nodes within 10 % of the
+#: best of 0.5-4 MiB.
+CHUNK_ELEMENTS = 1 << 19
 
 
 def _preactivation(xr: Tensor, xl: Tensor, attr: Tensor | None, w_edge: Tensor | None) -> Tensor:
@@ -121,7 +125,7 @@ def dense_gatv2_logits(
         attr: ``[G, n, n, D]`` dense edge features of the edge ``j -> i``. (default: ``None``)
         w_edge: ``[D, H, C]`` edge projection (``lin_edge.weight`` transposed and reshaped).
             (default: ``None``)
-        chunk_elements: pre-activation elements processed per chunk. (default: ``2**20``)
+        chunk_elements: pre-activation elements processed per chunk. (default: ``2**19``)
 
     Returns:
         ``[G, n, n, H]`` logits.

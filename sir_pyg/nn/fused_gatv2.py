@@ -23,8 +23,10 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-#: ``[E_c, H, C]`` elements per chunk (16 MiB of float32).
-CHUNK_ELEMENTS = 1 << 22
+#: ``[E_c, H, C]`` elements per chunk (2 MiB of float32, cache-sized: logits + aggregation
+#: forward + backward over 7,168 edges, 4 heads x 128 channels, 2 threads, was 1.4-1.8x
+#: faster than with 16 MiB chunks).
+CHUNK_ELEMENTS = 1 << 19
 
 
 def _chunks(num_edges: int, per_edge: int, chunk_elements: int) -> list[tuple[int, int]]:
@@ -167,7 +169,7 @@ def fused_gatv2_logits(
         negative_slope: LeakyReLU slope. (default: ``0.2``)
         attr: ``[E, D]`` edge features. (default: ``None``)
         w_edge: ``[D, H, C]`` edge projection. (default: ``None``)
-        chunk_elements: ``[E_c, H, C]`` elements per chunk. (default: ``2**22``)
+        chunk_elements: ``[E_c, H, C]`` elements per chunk. (default: ``2**19``)
 
     Returns:
         ``[E, H]`` logits.
@@ -196,7 +198,7 @@ def fused_gatv2_aggregate(
         xl: ``[N_src, H, C]`` source projections.
         edge_index: ``[2, E]`` long (row 0 source, row 1 target).
         num_nodes: number of targets ``N_dst``.
-        chunk_elements: ``[E_c, H, C]`` elements per chunk. (default: ``2**22``)
+        chunk_elements: ``[E_c, H, C]`` elements per chunk. (default: ``2**19``)
 
     Returns:
         ``[N_dst, H, C]`` aggregated messages.
