@@ -3,6 +3,8 @@
 Observations are the project's synthetic ray-cast scenes (a table, robot, gripper and
 five cubes), prepared before timing; encoders have random weights (speed does not depend
 on them). Targets (issue "scene graphs"): label+boxes ≥ 2000, +crops ≥ 500, +points ≥ 300.
+Two rates per configuration: one frame at a time (``transform(frame)``, the control step)
+and ``--batch`` frames per call (``apply_many``, as the dataset builds its cache).
 
     python benchmarks/bench_scene_graphs.py [--seconds 5] [--out results/scene_graphs.json]
 """
@@ -21,7 +23,7 @@ from pathlib import Path
 import torch
 
 from sir_pyg.data.synthetic import synthetic_observation
-from sir_pyg.data.transforms import scene_graph_transform
+from sir_pyg.data.transforms import apply_many, scene_graph_transform
 from sir_pyg.data.vocabulary import LabelVocabulary
 from sir_pyg.encoders.inference import resolve_precision
 
@@ -39,6 +41,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seconds", type=float, default=5.0)
     parser.add_argument("--frames", type=int, default=32, help="distinct observations")
+    parser.add_argument(
+        "--batch", type=int, default=32, help="frames per apply_many call (the cache build's)"
+    )
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument(
         "--precision",
@@ -75,8 +80,21 @@ def main() -> None:
                 transform(frames[count % len(frames)])
                 count += 1
         rate = count / (time.perf_counter() - start)
-        results[name] = {"frames_per_s": rate, "frames": count}
-        print(f"{name:>22}: {rate:8.1f} frames/s", flush=True)
+        batch = [frames[i % len(frames)] for i in range(args.batch)]
+        apply_many(transform, batch)  # warm-up
+        batched, start = 0, time.perf_counter()
+        with torch.inference_mode():
+            while time.perf_counter() - start < args.seconds:
+                apply_many(transform, batch)
+                batched += len(batch)
+        batched_rate = batched / (time.perf_counter() - start)
+        results[name] = {
+            "frames_per_s": rate,
+            "frames": count,
+            "batched_frames_per_s": batched_rate,
+            "batched_frames": batched,
+        }
+        print(f"{name:>22}: {rate:8.1f} frames/s, {batched_rate:8.1f} batched", flush=True)
     shutil.rmtree(tmp)
     meta = {
         "command": " ".join(sys.argv),
@@ -86,12 +104,14 @@ def main() -> None:
         "encoder_dtype": str(resolve_precision(args.precision)),
         "image_size": 128,
         "cameras": 2,
+        "batch": args.batch,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"meta": meta, "results": results}, indent=1))
-    print("\n| configuration | frames/s |\n|---|---|")
+    print(f"\n| configuration | frames/s, one at a time | frames/s, {args.batch} per call |")
+    print("|---|---|---|")
     for name, r in results.items():
-        print(f"| {name} | {r['frames_per_s']:.0f} |")
+        print(f"| {name} | {r['frames_per_s']:.0f} | {r['batched_frames_per_s']:.0f} |")
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -110,3 +111,81 @@ def test_dataset_batched_build_equals_frame_by_frame(tmp_path: Path) -> None:
     for i in range(len(one)):
         for cam in ("left", "right"):
             torch.testing.assert_close(one[i][cam].x, many[i][cam].x)
+
+
+def mixed_frames() -> list:
+    """Frames of two image sizes, an instance id past 2**16 (float work image) in one."""
+    frames = [synthetic_observation(seed=s, num_objects=3 + s % 3, size=48) for s in range(5)]
+    frames += [synthetic_observation(seed=9, num_objects=4, size=64)]
+    big = synthetic_observation(seed=11, num_objects=3, size=48)
+    cameras = {}
+    for cam, frame in big.cameras.items():
+        seg = frame.segmentation.astype(np.int64)
+        seg[seg == 2] = 70_000  # the robot (87 pixels per view)
+        cameras[cam] = dataclasses.replace(frame, segmentation=seg)
+    names = dict(big.id_to_name)
+    names[70_000] = names.pop(2)
+    big = dataclasses.replace(big, cameras=cameras, id_to_name=names)
+    return [*frames[:3], big, *frames[3:]]
+
+
+@pytest.mark.parametrize("opening", [0, 3, 4])
+def test_extract_instances_many_equals_one_by_one(opening: int) -> None:
+    from sir_pyg.data.transforms import ExtractInstances
+
+    frames = mixed_frames()
+    extract = ExtractInstances(opening=opening, min_pixels=4)
+    batched = extract.forward_many(frames)
+    for frame, views in zip(frames, batched):
+        alone = extract(frame)
+        assert views.keys() == alone.keys()
+        for cam, view in views.items():
+            assert view.keys() == alone[cam].keys()
+            for key, value in view.items():
+                if isinstance(value, torch.Tensor):
+                    assert value.dtype == alone[cam][key].dtype, key
+                    assert torch.equal(value, alone[cam][key]), key
+                else:
+                    assert value == alone[cam][key], key
+    assert 70_000 in batched[3]["left"].instance.tolist()
+
+
+@pytest.mark.parametrize("views", ["split", "fusion"])
+def test_label_box_chain_batched_is_bitwise_per_frame(views: str) -> None:
+    frames = mixed_frames()
+    vocab = LabelVocabulary(VOCAB.labels, aliases={f"cube_{i}": "cube" for i in range(9)})
+    transform = scene_graph_transform(("label", "box"), vocabulary=vocab, views=views)
+    batched = apply_many(transform, frames)
+    for frame, out in zip(frames, batched):
+        alone = transform(frame)
+        graphs_a = alone if isinstance(alone, dict) else {"g": alone}
+        graphs_b = out if isinstance(out, dict) else {"g": out}
+        for key, g in graphs_a.items():
+            h = graphs_b[key]
+            assert sorted(g.keys()) == sorted(h.keys())
+            for field in g.keys():  # noqa: SIM118
+                if isinstance(g[field], torch.Tensor):
+                    assert g[field].dtype == h[field].dtype, field
+                    assert torch.equal(g[field], h[field]), field
+                else:
+                    assert g[field] == h[field], field
+
+
+def test_batched_graph_fields_own_their_storage() -> None:
+    frames = [synthetic_observation(seed=s, num_objects=4, size=48) for s in range(3)]
+    transform = scene_graph_transform(("label", "box"), vocabulary=VOCAB)
+    graphs = [g for out in apply_many(transform, frames) for g in out.values()]
+    for field in ("x", "edge_attr", "edge_index", "label", "relevant"):
+        pointers = {g[field].untyped_storage().data_ptr() for g in graphs}
+        assert len(pointers) == len(graphs), field  # no graph shares a buffer with another
+    graphs[0].edge_attr.add_(1)  # in-place changes stay in their own graph
+    again = [g for out in apply_many(transform, frames) for g in out.values()]
+    assert torch.equal(graphs[1].edge_attr, again[1].edge_attr)
+
+
+def test_batched_label_error_still_names_the_camera() -> None:
+    frames = [synthetic_observation(seed=s, num_objects=3, size=48) for s in range(2)]
+    small = LabelVocabulary(["table", "robot", "gripper"])  # no cube
+    transform = scene_graph_transform(("label", "box"), vocabulary=small, min_pixels=1)
+    with pytest.raises(ValueError, match=r"camera 'left'.*cube"):
+        apply_many(transform, frames)

@@ -37,6 +37,7 @@ from sir_pyg.data.transforms.label_features import AddLabelFeatures
 from sir_pyg.data.transforms.merge_observations import MergeObservations
 from sir_pyg.data.transforms.point_cloud_observation import PointCloudObservation
 from sir_pyg.data.transforms.point_features import AddPointFeatures, backproject
+from sir_pyg.data.transforms.view_nodes import ViewNodes
 from sir_pyg.data.transforms.view_transform import EncodedViewTransform, ViewTransform
 from sir_pyg.data.vocabulary import LabelVocabulary
 
@@ -97,7 +98,8 @@ def scene_graph_transform(
 
 def apply_many(transform: BaseTransform, samples: list[Any]) -> list[Any]:
     """Apply ``transform`` (a transform or a ``Compose``) to many samples, letting stages
-    with a ``forward_many`` (the encoder modalities) batch across all of them. Equals
+    with a ``forward_many`` batch across all of them (the instance extraction, label,
+    box and encoder modalities, the Split-View builder). Equals
     ``[transform(s) for s in samples]``."""
     stages = transform.transforms if isinstance(transform, Compose) else [transform]
     for stage in stages:
@@ -119,6 +121,7 @@ __all__ = [
     "LabelVocabulary",
     "MergeObservations",
     "PointCloudObservation",
+    "ViewNodes",
     "ViewTransform",
     "Views",
     "apply_many",

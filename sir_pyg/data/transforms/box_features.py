@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor
-from torch_geometric.data import Data
 
+from sir_pyg.data.transforms.extract_instances import Views
+from sir_pyg.data.transforms.view_nodes import ViewNodes
 from sir_pyg.data.transforms.view_transform import ViewTransform
 
 
@@ -41,7 +42,7 @@ class AddBoxFeatures(ViewTransform):
     """Adds ``box [N, 4]`` (pixels, exclusive max), ``x_box [N, 10]`` (normalised corners
     and centre) and ``box_centre [N, 2]`` (normalised, used for edge distances)."""
 
-    def transform_view(self, view: Data, camera: str) -> Data:
+    def transform_view(self, view: ViewNodes, camera: str) -> ViewNodes:
         masks = view.mask
         h, w = masks.shape[-2:]
         if "box" not in view:  # ExtractInstances already stores the cleaned masks' boxes
@@ -49,6 +50,23 @@ class AddBoxFeatures(ViewTransform):
         view.x_box = box_features(view.box, h, w)
         view.box_centre = view.x_box[:, 8:10]
         return view
+
+    def forward_many(self, samples: list[Views]) -> list[Views]:
+        """All views of many samples with one :func:`box_features` call per image size."""
+        copies = [self._copies(sample) for sample in samples]
+        by_size: dict[tuple[int, int], list[ViewNodes]] = {}
+        for sample in copies:
+            for view in sample.values():
+                if "box" not in view:
+                    view.box = mask_boxes(view.mask)
+                h, w = view.mask.shape[-2:]
+                by_size.setdefault((int(h), int(w)), []).append(view)
+        for (h, w), views in by_size.items():
+            feats = box_features(torch.cat([view.box for view in views]), h, w)
+            for view, f in zip(views, feats.split([len(view.box) for view in views])):
+                view.x_box = f
+                view.box_centre = f[:, 8:10]
+        return copies
 
     def __repr__(self) -> str:
         return f"{self.__class__.__name__}()"

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import functools
+import itertools
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 from torch_geometric.data import Data
 from torch_geometric.transforms import BaseTransform
+from torch_geometric.utils import to_dense_batch
 
 from sir_pyg import constants as c
 from sir_pyg.data.scene_graph import (
@@ -17,6 +20,7 @@ from sir_pyg.data.scene_graph import (
     validate_scene_graph,
 )
 from sir_pyg.data.transforms.extract_instances import Views
+from sir_pyg.data.transforms.view_nodes import ViewNodes
 
 _FIELD = {"label": "x_label", "box": "x_box", "crop": "x_crop", "points": "x_points"}
 
@@ -39,7 +43,43 @@ def _distance_edges(points: Tensor, edge_index: Tensor) -> Tensor:
     return (points[edge_index[0]] - points[edge_index[1]]).norm(dim=-1, keepdim=True).float()
 
 
-def _check_fields(view: Data, camera: str, modalities: tuple[str, ...]) -> None:
+@functools.lru_cache(maxsize=64)
+def _pair_index(num_nodes: int, width: int) -> Tensor:
+    """Flat indices into a ``[width, width]`` matrix of the edges of
+    :func:`~sir_pyg.data.scene_graph.fully_connected_edge_index` ``(num_nodes)``."""
+    src, dst = fully_connected_edge_index(num_nodes)
+    return src * width + dst
+
+
+def _distance_edges_many(points: list[Tensor], sizes: list[int]) -> list[Tensor]:
+    """:func:`_distance_edges` over the fully connected graphs of many views at once
+    (padded pairwise differences, one gather); each result has its own storage."""
+    if len(points) == 1:
+        return [_distance_edges(points[0], fully_connected_edge_index(sizes[0]))]
+    width = max(sizes)
+    dense, _ = to_dense_batch(
+        torch.cat(points), torch.arange(len(sizes)).repeat_interleave(torch.tensor(sizes))
+    )
+    dist = (dense.unsqueeze(2) - dense.unsqueeze(1)).norm(dim=-1).float().view(-1)
+    edges = [n * (n - 1) for n in sizes]
+    index = torch.cat([_pair_index(n, width) for n in sizes]) + torch.arange(
+        0, len(sizes) * width * width, width * width
+    ).repeat_interleave(torch.tensor(edges))
+    return [part.clone() for part in dist[index].view(-1, 1).split(edges)]
+
+
+def _relevant_k_many(relevant: list[Tensor], sizes: list[int]) -> list[Tensor]:
+    """:func:`_relevant_k` of many views with one segment sum."""
+    if len(relevant) == 1:
+        return [_relevant_k(relevant[0])]
+    view_of = torch.arange(len(sizes)).repeat_interleave(torch.tensor(sizes))
+    counts = torch.zeros(len(sizes), dtype=torch.long).index_add_(
+        0, view_of, torch.cat(relevant).long()
+    )
+    return list(counts.clamp_min_(1).view(-1, 1).unbind(0))
+
+
+def _check_fields(view: ViewNodes | Data, camera: str, modalities: tuple[str, ...]) -> None:
     for m in modalities:
         if _FIELD[m] not in view:
             raise ValueError(
@@ -71,28 +111,46 @@ class BuildSplitViewGraphs(BaseTransform):
         self.validate = validate
 
     def forward(self, data: Views) -> dict[str, Data]:
-        out: dict[str, Data] = {}
-        for cam, view in data.items():
-            _check_fields(view, cam, self.modalities)
-            n = int(view.mask.size(0))
-            if n == 0:
-                raise ValueError(f"camera {cam!r} sees no object: its Split-View graph is empty")
-            x = torch.cat([view[_FIELD[m]] for m in self.modalities], dim=1).float()
-            edge_index = fully_connected_edge_index(n)
-            if "points" in self.modalities:
-                edge_attr = _distance_edges(view[c.POS], edge_index)
-            elif "box" in self.modalities:
-                edge_attr = _distance_edges(view.box_centre, edge_index)
-            else:
-                edge_attr = torch.ones(edge_index.size(1), 1)
-            g = Data(x=x, edge_index=edge_index, edge_attr=edge_attr)
-            g[c.LABEL] = view[c.LABEL] if c.LABEL in view else torch.full((n,), -1)
-            g[c.NAMES] = list(view[c.NAMES])
-            g[c.RELEVANT] = view.relevant
-            g[c.K] = _relevant_k(view.relevant)
-            if c.POS in view:
-                g[c.POS] = view[c.POS]
-            out[cam] = validate_scene_graph(g, where=f"camera {cam!r}") if self.validate else g
+        return self.forward_many([data])[0]
+
+    def forward_many(self, samples: list[Views]) -> list[dict[str, Data]]:
+        """:meth:`forward` of many samples; the edge distances and ``k`` of all their
+        views are computed together."""
+        views: list[ViewNodes] = []
+        for sample in samples:
+            for cam, view in sample.items():
+                _check_fields(view, cam, self.modalities)
+                if int(view.mask.size(0)) == 0:
+                    raise ValueError(
+                        f"camera {cam!r} sees no object: its Split-View graph is empty"
+                    )
+                views.append(view)
+        sizes = [int(view.mask.size(0)) for view in views]
+        if "points" in self.modalities:
+            edge_attr = _distance_edges_many([view[c.POS] for view in views], sizes)
+        elif "box" in self.modalities:
+            edge_attr = _distance_edges_many([view.box_centre for view in views], sizes)
+        else:
+            edge_attr = [torch.ones(n * (n - 1), 1) for n in sizes]
+        k = _relevant_k_many([view.relevant for view in views], sizes)
+        fields = [_FIELD[m] for m in self.modalities]
+        out: list[dict[str, Data]] = []
+        it = iter(zip(views, sizes, edge_attr, k))
+        for sample in samples:
+            graphs: dict[str, Data] = {}
+            for cam, (view, n, attr, k_view) in zip(sample, itertools.islice(it, len(sample))):
+                x = torch.cat([view[f] for f in fields], dim=1).float()
+                g = Data(x=x, edge_index=fully_connected_edge_index(n), edge_attr=attr)
+                g[c.LABEL] = view[c.LABEL] if c.LABEL in view else torch.full((n,), -1)
+                g[c.NAMES] = list(view[c.NAMES])
+                g[c.RELEVANT] = view.relevant
+                g[c.K] = k_view
+                if c.POS in view:
+                    g[c.POS] = view[c.POS]
+                graphs[cam] = (
+                    validate_scene_graph(g, where=f"camera {cam!r}") if self.validate else g
+                )
+            out.append(graphs)
         return out
 
     def __repr__(self) -> str:

@@ -7,10 +7,10 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch_geometric.data import Data
 
 from sir_pyg.data.transforms.box_features import mask_boxes
 from sir_pyg.data.transforms.extract_instances import binary_dilation
+from sir_pyg.data.transforms.view_nodes import ViewNodes
 from sir_pyg.data.transforms.view_transform import EncodedViewTransform
 
 
@@ -166,10 +166,10 @@ class AddCropFeatures(EncodedViewTransform):
         self.crop_size = crop_size
         self.dilation = dilation
 
-    def inputs(self, view: Data, camera: str) -> Tensor:
+    def inputs(self, view: ViewNodes, camera: str) -> Tensor:
         return self.inputs_many([(view, camera)])[0]
 
-    def inputs_many(self, views: list[tuple[Data, str]]) -> list[Tensor]:
+    def inputs_many(self, views: list[tuple[ViewNodes, str]]) -> list[Tensor]:
         """The crops of several views in one resampling call when their images share a
         size (:func:`extract_crops_many`), else view by view."""
         if len({tuple(v.rgb.shape) for v, _ in views}) > 1:

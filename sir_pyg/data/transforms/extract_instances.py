@@ -2,21 +2,21 @@
 
 from __future__ import annotations
 
-from typing import Any
+import itertools
 
 import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from torch_geometric.data import Data
 from torch_geometric.transforms import BaseTransform
 
 from sir_pyg import constants as c
 from sir_pyg.data.observation import Observation, ObservationError, validate_observation
+from sir_pyg.data.transforms.view_nodes import ViewNodes
 
-#: A sample between transforms: camera name → per-view ``Data`` (Split-View layout).
-Views = dict[str, Data]
+#: A sample between transforms: camera name → per-view node set (Split-View layout).
+Views = dict[str, ViewNodes]
 
 
 def binary_opening(masks: Tensor, size: int) -> Tensor:
@@ -57,7 +57,8 @@ class ExtractInstances(BaseTransform):
     For each camera, every instance id in the segmentation (except background 0) becomes a
     node: its mask is cleaned with a morphological opening (as in the authors' rollouts)
     and dropped if fewer than :obj:`min_pixels` pixels remain. Nodes are ordered by
-    instance id. The output maps camera name → ``Data`` with ``mask [N, H, W]`` bool,
+    instance id. The output maps camera name →
+    :class:`~sir_pyg.data.transforms.ViewNodes` with ``mask [N, H, W]`` bool,
     ``instance [N]`` long, ``box [N, 4]`` (tight pixel box of the cleaned mask, x0, y0,
     x1, y1 with exclusive max), ``names``, ``relevant [N]`` bool, the camera's ``rgb``,
     ``depth``, ``intrinsics``, ``extrinsics`` as tensors, and ``instruction``/``task``;
@@ -90,84 +91,127 @@ class ExtractInstances(BaseTransform):
         self._kernel = np.ones((opening, opening), np.uint8) if opening > 1 else None
 
     def forward(self, data: Observation, where: str = "") -> Views:
-        obs = validate_observation(data, where, allow_invalid_depth=self.allow_invalid_depth)
-        cameras = self.cameras if self.cameras is not None else list(obs.cameras)
-        unknown = [cam for cam in cameras if cam not in obs.cameras]
-        if unknown:
-            raise ObservationError(
-                f"{where + ': ' if where else ''}cameras {unknown} are not in the observation "
-                f"(it has {list(obs.cameras)})"
-            )
-        views: Views = {}
-        for cam in cameras:
-            frame = obs.cameras[cam]
-            masks, ids, boxes = self._instances(np.asarray(frame.segmentation))
-            names = [obs.id_to_name[int(i)] for i in ids]
-            view = Data(
-                mask=torch.from_numpy(masks),
-                instance=torch.from_numpy(ids.astype(np.int64)),
-                box=torch.from_numpy(boxes.astype(np.int64)),
-                relevant=torch.tensor([n in obs.relevant for n in names], dtype=torch.bool),
-                rgb=torch.from_numpy(np.ascontiguousarray(frame.rgb)),
-                depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
-                intrinsics=torch.as_tensor(frame.intrinsics, dtype=torch.float64),
-                extrinsics=torch.as_tensor(frame.extrinsics, dtype=torch.float64),
-            )
-            view[c.NAMES] = names
-            view.instruction = obs.instruction
-            view.task = obs.task
-            view.num_nodes = len(names)
-            views[cam] = view
-        if all(v.num_nodes == 0 for v in views.values()):
-            raise ObservationError(
-                f"{where + ': ' if where else ''}no instance is visible in any of the cameras "
-                f"{cameras} (after dropping masks under {self.min_pixels} pixels)"
-            )
-        return views
+        return self._extract([data], where)[0]
+
+    def forward_many(self, samples: list[Observation]) -> list[Views]:
+        """:meth:`forward` of many observations, the per-pixel work batched over all their
+        views (one opening, one count and one mask comparison per image size)."""
+        return self._extract(samples, "")
+
+    def _extract(self, samples: list[Observation], where: str) -> list[Views]:
+        prefix = f"{where}: " if where else ""
+        jobs: list[tuple[Observation, str]] = []
+        per_sample: list[int] = []
+        for data in samples:
+            obs = validate_observation(data, where, allow_invalid_depth=self.allow_invalid_depth)
+            cameras = self.cameras if self.cameras is not None else list(obs.cameras)
+            unknown = [cam for cam in cameras if cam not in obs.cameras]
+            if unknown:
+                raise ObservationError(
+                    f"{prefix}cameras {unknown} are not in the observation "
+                    f"(it has {list(obs.cameras)})"
+                )
+            jobs += [(obs, cam) for cam in cameras]
+            per_sample.append(len(cameras))
+        found = self._instances_many([np.asarray(o.cameras[cam].segmentation) for o, cam in jobs])
+        out: list[Views] = []
+        it = iter(zip(jobs, found))
+        for count in per_sample:
+            views: Views = {}
+            for (obs, cam), (masks, ids, boxes) in itertools.islice(it, count):
+                frame = obs.cameras[cam]
+                names = [obs.id_to_name[i] for i in ids.tolist()]
+                relevant = obs.relevant
+                views[cam] = ViewNodes(
+                    mask=torch.from_numpy(masks),
+                    instance=torch.from_numpy(ids),
+                    box=torch.from_numpy(boxes),
+                    relevant=torch.tensor([n in relevant for n in names], dtype=torch.bool),
+                    rgb=torch.from_numpy(np.ascontiguousarray(frame.rgb)),
+                    depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
+                    intrinsics=torch.as_tensor(frame.intrinsics, dtype=torch.float64),
+                    extrinsics=torch.as_tensor(frame.extrinsics, dtype=torch.float64),
+                    instruction=obs.instruction,
+                    task=obs.task,
+                )
+                views[cam][c.NAMES] = names
+            if all(v.num_nodes == 0 for v in views.values()):
+                raise ObservationError(
+                    f"{prefix}no instance is visible in any of the cameras {list(views)} "
+                    f"(after dropping masks under {self.min_pixels} pixels)"
+                )
+            out.append(views)
+        return out
 
     def _open_labels(self, seg: np.ndarray) -> np.ndarray:
-        """Per-instance morphological opening of a whole label image in four C passes.
+        """Per-instance morphological opening of label images ``[V, H, W]`` (uint16, or a
+        float dtype that holds the ids exactly) in four C passes over all of them.
 
         A pixel survives the erosion of its instance iff the min and max of the labels
         in its window agree (the window lies inside one instance). A nonzero eroded pixel
         ``q`` implies its whole window carries ``q``'s label, so a pixel ``p`` is in the
         opening of its own instance iff some eroded pixel lies in ``p``'s (reflected)
         window: a binary dilation of the eroded support. Exact, no per-instance loop.
+        The images are stacked vertically with ``opening // 2`` separator rows that are
+        neutral for each pass (the dtype's max for the erosion, 0 otherwise), so no
+        window reaches a neighbouring image and the image borders act as OpenCV's default
+        border does for a single image.
         """
         if self._kernel is None:
             return seg
-        top = int(seg.max(initial=0))
-        work: np.ndarray[Any, np.dtype[np.uint16 | np.float32]]
-        if top < 65536:
-            work = seg.astype(np.uint16, copy=False)
-        else:  # float32 holds ids exactly up to 2**24
-            work = seg.astype(np.float32, copy=False)
+        v, h, w = seg.shape
+        gap = self.opening // 2
         a = self.opening // 2
         anchor, reflected = (a, a), (self.opening - 1 - a,) * 2
-        low = cv2.erode(work, self._kernel, anchor=anchor)
-        high = cv2.dilate(work, self._kernel, anchor=anchor)
-        core = ((low == high) & (work != 0)).view(np.uint8)
+        top = np.iinfo(seg.dtype).max if seg.dtype == np.uint16 else np.finfo(seg.dtype).max
+        work = np.zeros((v, h + gap, w), seg.dtype)
+        work[:, :h] = seg
+        ceiling = work.copy()
+        ceiling[:, h:] = top
+        low = cv2.erode(ceiling.reshape(-1, w), self._kernel, anchor=anchor)
+        flat = work.reshape(-1, w)
+        high = cv2.dilate(flat, self._kernel, anchor=anchor)
+        core = ((low == high) & (flat != 0)).view(np.uint8)
         keep = cv2.dilate(core, self._kernel, anchor=reflected).view(bool)
-        return np.where(keep, seg, 0)
+        return np.where(keep, flat, 0).reshape(v, h + gap, w)[:, :h]
 
-    def _instances(self, seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Cleaned masks ``[N, H, W]`` bool, ids ``[N]`` and tight boxes ``[N, 4]`` (x0, y0,
-        x1, y1; max exclusive), vectorised over instances."""
-        h, w = seg.shape
-        opened = self._open_labels(seg)
-        flat = opened.ravel()  # validated: ids >= 0
-        if not np.can_cast(flat.dtype, np.intp):  # float32 work image (ids >= 2**16), uint64
-            flat = flat.astype(np.intp)
-        counts = np.bincount(flat)
-        counts[0] = 0
-        ids = np.flatnonzero(counts >= self.min_pixels).astype(np.int64)
-        if ids.size == 0:
-            return np.zeros((0, h, w), bool), ids, np.zeros((0, 4), np.int64)
-        masks = opened[None] == ids.astype(opened.dtype)[:, None, None]
-        # One C call per mask is cheaper here than reductions over the [N, H, W] stack.
-        boxes = np.array([cv2.boundingRect(m) for m in masks.view(np.uint8)], dtype=np.int64)
-        boxes[:, 2:] += boxes[:, :2]  # (x, y, w, h) -> (x0, y0, x1, y1), max exclusive
-        return masks, ids, boxes
+    def _instances_many(
+        self, segs: list[np.ndarray]
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per label image: cleaned masks ``[N, H, W]`` bool, ids ``[N]`` int64 (ascending)
+        and tight boxes ``[N, 4]`` int64 (x0, y0, x1, y1; max exclusive); images of one
+        size are processed together."""
+        out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [None] * len(segs)  # type: ignore[list-item]
+        by_shape: dict[tuple[int, ...], list[int]] = {}
+        for i, seg in enumerate(segs):
+            by_shape.setdefault(seg.shape, []).append(i)
+        for members in by_shape.values():
+            top = max(int(segs[i].max(initial=0)) for i in members)
+            # OpenCV's morphology takes uint16 or floats; float32 holds ids exactly up to
+            # 2**24, float64 up to 2**53 (validated ids are >= 0).
+            dtype: type[np.generic]
+            dtype = np.uint16 if top < 2**16 else np.float32 if top < 2**24 else np.float64
+            stack = np.stack([segs[i] for i in members]).astype(dtype, copy=False)
+            opened = self._open_labels(stack)
+            v, size = len(members), top + 1
+            offsets = (np.arange(v, dtype=np.intp) * size).reshape(v, 1, 1)
+            counts = np.bincount((opened.astype(np.intp) + offsets).ravel(), minlength=v * size)
+            counts = counts.reshape(v, size)
+            counts[:, 0] = 0
+            view_of, ids = np.nonzero(counts >= self.min_pixels)
+            masks = opened[view_of] == ids.astype(dtype)[:, None, None]
+            # One C call per mask is cheaper here than reductions over the [N, H, W] stack.
+            boxes = np.array(
+                [cv2.boundingRect(m) for m in masks.view(np.uint8)], dtype=np.int64
+            ).reshape(-1, 4)
+            boxes[:, 2:] += boxes[:, :2]  # (x, y, w, h) -> (x0, y0, x1, y1), max exclusive
+            ends = np.cumsum(np.bincount(view_of, minlength=v))
+            starts = ends - np.bincount(view_of, minlength=v)
+            ids = ids.astype(np.int64)
+            for j, i in enumerate(members):
+                lo, hi = starts[j], ends[j]
+                out[i] = (masks[lo:hi], ids[lo:hi], boxes[lo:hi])
+        return out
 
     def __repr__(self) -> str:
         return (

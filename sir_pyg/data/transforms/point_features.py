@@ -7,11 +7,11 @@ from pathlib import Path
 
 import torch
 from torch import Tensor, nn
-from torch_geometric.data import Data
 
 from sir_pyg import constants as c
 from sir_pyg.data.transforms.crop_features import _resolve_encoder
 from sir_pyg.data.transforms.extract_instances import Views
+from sir_pyg.data.transforms.view_nodes import ViewNodes
 from sir_pyg.data.transforms.view_transform import EncodedViewTransform
 
 
@@ -76,7 +76,7 @@ class AddPointFeatures(EncodedViewTransform):
         self.seed = seed
 
     @torch.no_grad()
-    def inputs(self, view: Data, camera: str) -> Tensor:
+    def inputs(self, view: ViewNodes, camera: str) -> Tensor:
         """Sets ``pos``; returns the centred sampled points ``[N, P, 3]``."""
         depth = view.depth
         world = backproject(depth, view.intrinsics, view.extrinsics).view(-1, 3)
@@ -97,7 +97,7 @@ class AddPointFeatures(EncodedViewTransform):
         pick = torch.multinomial(weights, self.num_points, replacement=True, generator=gen)
         return world[pick] - view[c.POS].unsqueeze(1)  # [N, P, 3]
 
-    def transform_view(self, view: Data, camera: str) -> Data:
+    def transform_view(self, view: ViewNodes, camera: str) -> ViewNodes:
         points = self.inputs(view, camera)
         if self.encoder is not None:
             view[self.field] = self._encode(points)

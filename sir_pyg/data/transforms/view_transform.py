@@ -13,10 +13,12 @@ from torch_geometric.transforms import BaseTransform
 
 from sir_pyg.compile_fallback import warn_compile_failed
 from sir_pyg.data.transforms.extract_instances import Views
+from sir_pyg.data.transforms.view_nodes import ViewNodes
 
 
 class ViewTransform(BaseTransform):
-    """A transform applied to every view of a sample (``dict`` camera → ``Data``).
+    """A transform applied to every view of a sample (``dict`` camera → :class:`ViewNodes`;
+    a :class:`~torch_geometric.data.Data` per view works too).
 
     Subclasses implement :meth:`transform_view`, which receives a shallow copy of the
     view (assigning new fields never touches the caller's data) and returns it.
@@ -27,7 +29,9 @@ class ViewTransform(BaseTransform):
 
     def _copies(self, data: Views) -> Views:
         """Shallow copies of the views, after checking they carry :attr:`requires`."""
-        if not isinstance(data, dict) or not all(isinstance(v, Data) for v in data.values()):
+        if not isinstance(data, dict) or not all(
+            isinstance(v, (ViewNodes, Data)) for v in data.values()
+        ):
             raise TypeError(
                 f"{self.__class__.__name__} expects the per-view dict made by ExtractInstances, "
                 f"got {type(data).__name__}"
@@ -51,7 +55,7 @@ class ViewTransform(BaseTransform):
         return [self(sample) for sample in samples]
 
     @abstractmethod
-    def transform_view(self, view: Data, camera: str) -> Data:
+    def transform_view(self, view: ViewNodes, camera: str) -> ViewNodes:
         """Add this transform's fields to ``view`` (a shallow copy) and return it."""
 
 
@@ -70,10 +74,10 @@ class EncodedViewTransform(ViewTransform):
     batch_size: int = 512
 
     @abstractmethod
-    def inputs(self, view: Data, camera: str) -> Tensor:
+    def inputs(self, view: ViewNodes, camera: str) -> Tensor:
         """Encoder inputs ``[N, ...]`` of the view's nodes (may set cheap fields on ``view``)."""
 
-    def inputs_many(self, views: list[tuple[Data, str]]) -> list[Tensor]:
+    def inputs_many(self, views: list[tuple[ViewNodes, str]]) -> list[Tensor]:
         """:meth:`inputs` of several ``(view, camera)`` pairs (a subclass may batch them)."""
         return [self.inputs(view, cam) for view, cam in views]
 
@@ -125,7 +129,7 @@ class EncodedViewTransform(ViewTransform):
             return self._encode(inputs)
         return torch.cat(parts)
 
-    def transform_view(self, view: Data, camera: str) -> Data:
+    def transform_view(self, view: ViewNodes, camera: str) -> ViewNodes:
         view[self.field] = self._encode(self.inputs(view, camera))
         return view
 

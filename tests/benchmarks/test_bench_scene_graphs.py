@@ -1,0 +1,38 @@
+"""The scene-graph benchmark runs end to end on a tiny setting and writes both rates."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_scene_graphs.py"
+
+
+def test_tiny_run_writes_one_at_a_time_and_batched_rates(tmp_path: Path) -> None:
+    out = tmp_path / "scene_graphs.json"
+    args = ["--seconds", "0.05", "--frames", "2", "--batch", "3", "--out", str(out)]
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    payload = json.loads(out.read_text())
+    assert payload["meta"]["batch"] == 3
+    rows = payload["results"]
+    assert set(rows) == {
+        "label+box, split",
+        "label+box, fusion",
+        "crop+box, split",
+        "crop+box, fusion",
+        "label+points, split",
+    }
+    for name, row in rows.items():
+        assert row["frames"] >= 1 and row["frames_per_s"] > 0, name
+        assert row["batched_frames"] % 3 == 0 and row["batched_frames"] >= 3, name
+        assert row["batched_frames_per_s"] > 0, name
+    assert "| label+box, split |" in proc.stdout and "3 per call" in proc.stdout
