@@ -192,12 +192,18 @@ def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid
     rot = t[:3, :3]
     if (
         float(np.abs(rot @ rot.T - _EYE3).max()) > 1e-4
-        or not math.isclose(float(np.linalg.det(rot)), 1.0, abs_tol=1e-4)
+        or not math.isclose(_det3(rot.tolist()), 1.0, abs_tol=1e-4)
         or float(np.abs(t[3] - _LAST_ROW).max()) > 1e-6
     ):
         _fail(
             where, "`extrinsics` must be a rigid transform (orthonormal rotation, last row 0 0 0 1)"
         )
+
+
+def _det3(m: list[list[float]]) -> float:
+    """Determinant of a 3×3 matrix (nested lists): ~10× cheaper than ``np.linalg.det``."""
+    (a, b, c_), (d, e, f), (g, h, i) = m
+    return a * (e * i - f * h) - b * (d * i - f * g) + c_ * (d * h - e * g)
 
 
 #: HDF5 observation keys of one camera (robomimic layout: ``obs/<camera>_<suffix>``).

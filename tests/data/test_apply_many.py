@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from sir_pyg.data.hdf5 import DemoWriter
+from sir_pyg.data.observation import Observation
 from sir_pyg.data.scene_graph_config import SceneGraphConfig
 from sir_pyg.data.synthetic import synthetic_observation
 from sir_pyg.data.transforms import AddCropFeatures, apply_many, scene_graph_transform
@@ -113,20 +114,25 @@ def test_dataset_batched_build_equals_frame_by_frame(tmp_path: Path) -> None:
             torch.testing.assert_close(one[i][cam].x, many[i][cam].x)
 
 
-def mixed_frames() -> list:
-    """Frames of two image sizes, an instance id past 2**16 (float work image) in one."""
-    frames = [synthetic_observation(seed=s, num_objects=3 + s % 3, size=48) for s in range(5)]
-    frames += [synthetic_observation(seed=9, num_objects=4, size=64)]
-    big = synthetic_observation(seed=11, num_objects=3, size=48)
+def renumbered(seed: int, size: int, new_id: int) -> Observation:
+    """A synthetic frame whose robot (id 2, ~87 pixels per view at 48 px) has id ``new_id``."""
+    obs = synthetic_observation(seed=seed, num_objects=3, size=size)
     cameras = {}
-    for cam, frame in big.cameras.items():
+    for cam, frame in obs.cameras.items():
         seg = frame.segmentation.astype(np.int64)
-        seg[seg == 2] = 70_000  # the robot (87 pixels per view)
+        seg[seg == 2] = new_id
         cameras[cam] = dataclasses.replace(frame, segmentation=seg)
-    names = dict(big.id_to_name)
-    names[70_000] = names.pop(2)
-    big = dataclasses.replace(big, cameras=cameras, id_to_name=names)
-    return [*frames[:3], big, *frames[3:]]
+    names = dict(obs.id_to_name)
+    names[new_id] = names.pop(2)
+    return dataclasses.replace(obs, cameras=cameras, id_to_name=names)
+
+
+def mixed_frames() -> list[Observation]:
+    """Frames of three image sizes; per size the ids need a float (id 70,000), uint8 and
+    uint16 (id 300) work image, and batching puts uint8 frames in a float batch."""
+    frames = [synthetic_observation(seed=s, num_objects=3 + s % 3, size=48) for s in range(5)]
+    frames += [synthetic_observation(seed=9, num_objects=4, size=64), renumbered(5, 56, 300)]
+    return [*frames[:3], renumbered(11, 48, 70_000), *frames[3:]]
 
 
 @pytest.mark.parametrize("opening", [0, 3, 4])

@@ -143,37 +143,37 @@ class ExtractInstances(BaseTransform):
             out.append(views)
         return out
 
-    def _open_labels(self, seg: np.ndarray) -> np.ndarray:
-        """Per-instance morphological opening of label images ``[V, H, W]`` (uint16, or a
-        float dtype that holds the ids exactly) in four C passes over all of them.
+    def _open_labels(self, work: np.ndarray, height: int) -> np.ndarray:
+        """Per-instance morphological opening, in place, of label images stacked in
+        ``work [V, height + opening // 2, W]`` (uint8, uint16, or a float dtype that holds
+        the ids exactly; rows past ``height`` are 0); returns the ``[V, height, W]`` view.
+        Four C passes over all images.
 
         A pixel survives the erosion of its instance iff the min and max of the labels
         in its window agree (the window lies inside one instance). A nonzero eroded pixel
         ``q`` implies its whole window carries ``q``'s label, so a pixel ``p`` is in the
         opening of its own instance iff some eroded pixel lies in ``p``'s (reflected)
         window: a binary dilation of the eroded support. Exact, no per-instance loop.
-        The images are stacked vertically with ``opening // 2`` separator rows that are
-        neutral for each pass (the dtype's max for the erosion, 0 otherwise), so no
-        window reaches a neighbouring image and the image borders act as OpenCV's default
-        border does for a single image.
+        The ``opening // 2`` separator rows under each image are neutral for each pass
+        (the dtype's max for the erosion, 0 otherwise), so no window reaches a
+        neighbouring image and the image borders act as OpenCV's default border does for
+        a single image.
         """
         if self._kernel is None:
-            return seg
-        v, h, w = seg.shape
-        gap = self.opening // 2
+            return work[:, :height]
+        w = work.shape[2]
         a = self.opening // 2
         anchor, reflected = (a, a), (self.opening - 1 - a,) * 2
-        top = np.iinfo(seg.dtype).max if seg.dtype == np.uint16 else np.finfo(seg.dtype).max
-        work = np.zeros((v, h + gap, w), seg.dtype)
-        work[:, :h] = seg
+        integer = np.issubdtype(work.dtype, np.integer)
         ceiling = work.copy()
-        ceiling[:, h:] = top
+        ceiling[:, height:] = np.iinfo(work.dtype).max if integer else np.finfo(work.dtype).max
         low = cv2.erode(ceiling.reshape(-1, w), self._kernel, anchor=anchor)
         flat = work.reshape(-1, w)
         high = cv2.dilate(flat, self._kernel, anchor=anchor)
         core = ((low == high) & (flat != 0)).view(np.uint8)
         keep = cv2.dilate(core, self._kernel, anchor=reflected).view(bool)
-        return np.where(keep, flat, 0).reshape(v, h + gap, w)[:, :h]
+        flat *= keep  # zero the removed pixels
+        return work[:, :height]
 
     def _instances_many(
         self, segs: list[np.ndarray]
@@ -187,16 +187,22 @@ class ExtractInstances(BaseTransform):
             by_shape.setdefault(seg.shape, []).append(i)
         for members in by_shape.values():
             top = max(int(segs[i].max(initial=0)) for i in members)
-            # OpenCV's morphology takes uint16 or floats; float32 holds ids exactly up to
-            # 2**24, float64 up to 2**53 (validated ids are >= 0).
+            # OpenCV's morphology takes uint8, uint16 or floats; float32 holds ids exactly
+            # up to 2**24, float64 up to 2**53 (validated ids are >= 0).
             dtype: type[np.generic]
-            dtype = np.uint16 if top < 2**16 else np.float32 if top < 2**24 else np.float64
-            stack = np.stack([segs[i] for i in members]).astype(dtype, copy=False)
-            opened = self._open_labels(stack)
+            if top < 2**8:
+                dtype = np.uint8
+            elif top < 2**16:
+                dtype = np.uint16
+            else:
+                dtype = np.float32 if top < 2**24 else np.float64
+            h, w = segs[members[0]].shape
+            work = np.zeros((len(members), h + self.opening // 2, w), dtype)
+            for j, i in enumerate(members):
+                work[j, :h] = segs[i]  # one cast per image, into the opening's buffer
+            opened = self._open_labels(work, h)
             v, size = len(members), top + 1
-            offsets = (np.arange(v, dtype=np.intp) * size).reshape(v, 1, 1)
-            counts = np.bincount((opened.astype(np.intp) + offsets).ravel(), minlength=v * size)
-            counts = counts.reshape(v, size)
+            counts = self._counts(opened, size)
             counts[:, 0] = 0
             view_of, ids = np.nonzero(counts >= self.min_pixels)
             masks = opened[view_of] == ids.astype(dtype)[:, None, None]
@@ -212,6 +218,18 @@ class ExtractInstances(BaseTransform):
                 lo, hi = starts[j], ends[j]
                 out[i] = (masks[lo:hi], ids[lo:hi], boxes[lo:hi])
         return out
+
+    @staticmethod
+    def _counts(opened: np.ndarray, size: int) -> np.ndarray:
+        """Pixels per id ``[V, size]`` int64 of label images ``[V, H, W]``."""
+        h, w = opened.shape[1:]
+        if opened.dtype == np.uint8 and h * w < 2**24:  # float32 bins count exactly
+            # OpenCV's histogram of a uint8 image is ~4× faster than np.bincount here.
+            hist = [cv2.calcHist([img], [0], None, [size], [0, size]) for img in opened]
+            return np.concatenate(hist, axis=1).T.astype(np.int64)
+        if not np.issubdtype(opened.dtype, np.integer):
+            opened = opened.astype(np.intp)
+        return np.stack([np.bincount(img.ravel(), minlength=size) for img in opened])
 
     def __repr__(self) -> str:
         return (
