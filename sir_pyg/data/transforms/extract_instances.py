@@ -126,7 +126,9 @@ class ExtractInstances(BaseTransform):
                     mask=torch.from_numpy(masks),
                     instance=torch.from_numpy(ids),
                     box=torch.from_numpy(boxes),
-                    relevant=torch.tensor([n in relevant for n in names], dtype=torch.bool),
+                    relevant=torch.from_numpy(
+                        np.fromiter((n in relevant for n in names), bool, len(names))
+                    ),
                     rgb=torch.from_numpy(np.ascontiguousarray(frame.rgb)),
                     depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
                     intrinsics=torch.as_tensor(frame.intrinsics, dtype=torch.float64),
