@@ -20,6 +20,7 @@ trainer:
   gradient_clip_val: 1.0
   default_root_dir: runs/sir
   callbacks:
+    # Best epoch by validation loss.
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: null  # -> <default_root_dir>/checkpoints (sir_pyg.cli)
@@ -28,8 +29,19 @@ trainer:
         monitor: val/loss
         mode: min
         save_top_k: 1
-        save_last: true
         every_n_epochs: 1
+    # last.ckpt after every epoch, for --ckpt_path last. Not `save_last: true` above:
+    # Lightning 2.6 writes that copy only when a new best is saved, so a run whose
+    # validation loss plateaus would resume from the epoch of its best (measured: epoch 13
+    # while training was in epoch 21).
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: null
+        filename: last
+        monitor: null
+        save_top_k: 1
+        every_n_epochs: 1
+        enable_version_counter: false
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args:
         logging_interval: step
