@@ -407,8 +407,9 @@ def _check_agent(agent: Any) -> None:
 # --- worker processes -------------------------------------------------------------------------
 
 
-def _worker_main(conn: mpc.Connection, factory: bytes, cfg: _Config, threads: int) -> None:
-    """Body of a spawned worker: make the agent, then run the jobs sent to it.
+def _worker_main(conn: mpc.Connection, cfg: _Config, threads: int) -> None:
+    """Body of a spawned worker: receive the pickled agent factory, make the agent, then
+    run the jobs sent to it.
 
     Unless ``OMP_NUM_THREADS`` is set, the worker's math libraries (and torch, if the agent
     imports it) get ``threads`` = cores / workers threads, so workers do not oversubscribe.
@@ -416,6 +417,10 @@ def _worker_main(conn: mpc.Connection, factory: bytes, cfg: _Config, threads: in
     user_threads = "OMP_NUM_THREADS" in os.environ
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, str(threads))
+    try:
+        factory = conn.recv_bytes()
+    except (EOFError, OSError):  # the parent is gone
+        return
     try:
         ensure_gl_backend()
         agent = pickle.loads(factory)()
@@ -470,20 +475,37 @@ class _WorkerPool:
         self.ctx = mp.get_context("spawn")
         self.factory, self.cfg = factory, cfg
         self.threads = max(1, (os.cpu_count() or 1) // n)
-        self.workers = [self._start() for _ in range(n)]
+        self.workers = [self._spawn() for _ in range(n)]  # all start up in parallel
+        for w in self.workers:
+            self._send_factory(w)
         self.startup_failures = 0
 
     def _start(self) -> _Worker:
+        """Spawn a worker, then hand it the factory over its connection."""
+        w = self._spawn()
+        self._send_factory(w)
+        return w
+
+    def _spawn(self) -> _Worker:
+        # The factory (a checkpoint's weights: megabytes) is not a Process argument: spawn
+        # writes those into a pipe whose read end the parent keeps open until the write
+        # ends, so a child that dies while starting (e.g. a script without the
+        # `if __name__ == "__main__":` guard) would block the parent forever.
         parent, child = self.ctx.Pipe()
         proc = self.ctx.Process(
             target=_worker_main,
-            args=(child, self.factory, self.cfg, self.threads),
+            args=(child, self.cfg, self.threads),
             daemon=True,
             name="sir-rollout-worker",
         )
         proc.start()
         child.close()
         return _Worker(proc, parent)
+
+    def _send_factory(self, w: _Worker) -> None:
+        # OSError: it died while starting; the main loop sees its sentinel.
+        with contextlib.suppress(OSError):
+            w.conn.send_bytes(self.factory)
 
     def restart(self, w: _Worker) -> None:
         w.conn.close()
@@ -566,7 +588,9 @@ def _run_processes(
                     if pool.startup_failures > MAX_STARTUP_FAILURES:
                         raise RuntimeError(
                             f"rollout workers died before running an episode "
-                            f"{pool.startup_failures} times (last: {reason})"
+                            f"{pool.startup_failures} times (last: {reason}); a script that "
+                            "calls run() with workers > 1 needs the `if __name__ == "
+                            "'__main__':` guard (workers are spawned and import it)"
                         )
                 else:
                     crashes.setdefault(job, []).append(reason)

@@ -419,6 +419,36 @@ def test_worker_start_up_failure_raises() -> None:
         run(_FailingFactory(), [TASK], 1, workers=1, processes=True, **KW)
 
 
+_UNGUARDED_SCRIPT = """
+import sys
+sys.path.insert(0, {agents!r})
+from test_runner_agents import HeavyFactory
+from sir_pyg.eval.runner import run
+# No `if __name__ == "__main__":` guard: every spawned worker re-runs this and dies.
+run(HeavyFactory(8), [{task!r}], 2, workers=2, image_size=32, progress=False)
+"""
+
+
+def test_workers_dying_at_start_up_raise_instead_of_hanging(tmp_path: Path) -> None:
+    """Spawned workers of a script without the main guard die while starting; with a
+    factory larger than a pipe buffer the parent used to block forever in spawn's write
+    of the process arguments. It must raise, naming the likely cause."""
+    script = tmp_path / "job.py"
+    agents = str(Path(__file__).parent)
+    script.write_text(_UNGUARDED_SCRIPT.format(agents=agents, task=TASK))
+    proc = subprocess.run(
+        [sys.executable, str(script)],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        check=False,
+    )
+    assert proc.returncode != 0
+    assert "rollout workers died before running an episode" in proc.stderr
+    assert "__main__" in proc.stderr
+
+
 _KILL_SCRIPT = """
 import functools, sys, time
 sys.path.insert(0, {agents!r})

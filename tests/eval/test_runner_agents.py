@@ -142,3 +142,14 @@ class ReplayAgent:
             part = np.concatenate([part, pad])
         self._t += self.chunk
         return part, views_of(obs)
+
+
+class HeavyFactory:
+    """Makes a :class:`ZeroAgent`, carrying ``megabytes`` of payload as a checkpoint's
+    weights would (the pickled factory is then larger than a pipe's buffer)."""
+
+    def __init__(self, megabytes: int) -> None:
+        self.payload = os.urandom(megabytes << 20)
+
+    def __call__(self) -> ZeroAgent:
+        return ZeroAgent()
