@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-import torch
 from torch import Tensor
 
 
@@ -50,12 +49,6 @@ class ViewNodes(dict[str, Any]):
     def clone(self) -> ViewNodes:
         """A deep copy: tensors cloned, lists copied (as :meth:`Data.clone`)."""
         return type(self)({k: _clone(v) for k, v in self.items()})
-
-    def to(self, device: torch.device | str) -> ViewNodes:
-        """A copy with every tensor moved to ``device``."""
-        return type(self)(
-            {k: v.to(device) if isinstance(v, Tensor) else v for k, v in self.items()}
-        )
 
     @property
     def num_nodes(self) -> int:
