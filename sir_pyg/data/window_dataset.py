@@ -240,11 +240,12 @@ class DemoWindowDataset(Dataset):
         self._storage = {
             cam: (Data.from_dict(s["data"]), s["slices"]) for cam, s in payload["storage"].items()
         }
-        n = int(self.demo_of_sample.numel())
         # Separated samples, filled on first access (as PyG's InMemoryDataset does): they
         # hold views of the storage, so the cache costs only the Data objects, and later
         # epochs skip `separate` (≈ 0.5 ms per sample and view on 2 cores).
-        self._separated: dict[str, list[Data | None]] = {cam: [None] * n for cam in self._storage}
+        self._separated: dict[str, list[Data | None]] = {
+            cam: [None] * len(self) for cam in self._storage
+        }
 
     # ------------------------------------------------------------------------------------
     def __len__(self) -> int:

@@ -117,15 +117,17 @@ class BuildSplitViewGraphs(BaseTransform):
         """:meth:`forward` of many samples; the edge distances and ``k`` of all their
         views are computed together."""
         views: list[ViewNodes] = []
+        sizes: list[int] = []
         for sample in samples:
             for cam, view in sample.items():
                 _check_fields(view, cam, self.modalities)
-                if int(view.mask.size(0)) == 0:
+                n = int(view.mask.size(0))
+                if n == 0:
                     raise ValueError(
                         f"camera {cam!r} sees no object: its Split-View graph is empty"
                     )
                 views.append(view)
-        sizes = [int(view.mask.size(0)) for view in views]
+                sizes.append(n)
         if "points" in self.modalities:
             edge_attr = _distance_edges_many([view[c.POS] for view in views], sizes)
         elif "box" in self.modalities:

@@ -121,13 +121,12 @@ class ExtractInstances(BaseTransform):
             for (obs, cam), (masks, ids, boxes) in itertools.islice(it, count):
                 frame = obs.cameras[cam]
                 names = [obs.id_to_name[i] for i in ids.tolist()]
-                relevant = obs.relevant
                 views[cam] = ViewNodes(
                     mask=torch.from_numpy(masks),
                     instance=torch.from_numpy(ids),
                     box=torch.from_numpy(boxes),
                     relevant=torch.from_numpy(
-                        np.fromiter((n in relevant for n in names), bool, len(names))
+                        np.fromiter((n in obs.relevant for n in names), bool, len(names))
                     ),
                     rgb=torch.from_numpy(np.ascontiguousarray(frame.rgb)),
                     depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
@@ -213,8 +212,9 @@ class ExtractInstances(BaseTransform):
                 [cv2.boundingRect(m) for m in masks.view(np.uint8)], dtype=np.int64
             ).reshape(-1, 4)
             boxes[:, 2:] += boxes[:, :2]  # (x, y, w, h) -> (x0, y0, x1, y1), max exclusive
-            ends = np.cumsum(np.bincount(view_of, minlength=v))
-            starts = ends - np.bincount(view_of, minlength=v)
+            per_view = np.bincount(view_of, minlength=v)
+            ends = np.cumsum(per_view)
+            starts = ends - per_view
             ids = ids.astype(np.int64)
             for j, i in enumerate(members):
                 lo, hi = starts[j], ends[j]
