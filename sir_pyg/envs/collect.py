@@ -1,14 +1,14 @@
 """Collect scripted-expert demos into a robomimic-layout HDF5 file (resumable).
 
-Two phases, as robosuite's cost dictates (physics ~70 steps/s, rendering two cameras a few
-steps/s):
+Each demo slot is one job for a worker process (``spawn`` context; ``workers=1`` runs the
+jobs in this process), in two steps on the worker's one ``render=True`` env:
 
-1. **Physics only**: each episode runs the task family's scripted expert
-   (:func:`sir_pyg.envs.experts.run_expert_episode`) on an env made with ``render=False``,
-   recording every action and the flattened sim state *before* it (``get_state()``), so step
-   ``t``'s observation shows the state action ``t`` was taken in. Only successful episodes
-   are kept; a failed attempt is counted and the slot retried with the next attempt's seed
-   (at most ``max_attempts`` times).
+1. **Physics only**: the task family's scripted expert
+   (:func:`sir_pyg.envs.experts.run_expert_episode`) runs without observing, recording
+   every action and the flattened sim state *before* it (``get_state()``), so step ``t``'s
+   observation shows the state action ``t`` was taken in. Only successful episodes are
+   kept; a failed attempt is counted and the slot retried with the next attempt's seed (at
+   most ``max_attempts`` times).
 
    ``noise`` > 0 collects DART-style data (Laskey et al., 2017): the env *executes* the
    expert's action plus Gaussian noise on the arm (position) part, clipped to ``[-1, 1]``,
@@ -17,11 +17,18 @@ steps/s):
    policy the noise. Each demo's ``ep_meta`` records ``noise`` and
    ``action_labels: "expert"``; the executed actions are not stored (the states are, and
    rendering uses only those).
-2. **Re-render**: every saved state is restored (``reset(seed)`` then ``set_state`` and
-   ``observation()``) in ``workers`` processes (``spawn`` context, each with its own
-   ``render=True`` env). Results come back to the parent, which alone writes, one complete
-   and flushed demo at a time (:class:`~sir_pyg.data.hdf5.DemoWriter`): a killed run keeps
-   every finished demo.
+2. **Re-render**: every saved state of the successful episode is restored
+   (``reset(seed)`` then ``set_state`` and ``observation()``), so no failed attempt and no
+   expert step pays for rendering.
+
+Results come back to the parent in slot order; it alone writes, one complete and flushed
+demo at a time (:class:`~sir_pyg.data.hdf5.DemoWriter`): a killed run keeps every finished
+demo. Both cores work from the first slot on (the expert rollouts used to run alone in the
+parent first, leaving the second core idle), and a worker keeps only the env of its current
+task: each robosuite env with an offscreen renderer holds about 0.5 GB, so a worker that
+kept one per task grew to 3.4 GB on the five lift tasks; it now stays near 1.7 GB, and the
+parent holds no env at all. The physics of a ``render=True`` env is the same, bit for bit,
+as that of a ``render=False`` one (tested), and as fast when nothing is observed.
 
 Seeds: demo slot ``episode`` (``0 .. demos_per_task-1``) of ``task`` uses
 :func:`episode_seed` ``(task, episode, attempt, seed)``, a hash of the four numbers mapped
@@ -148,9 +155,9 @@ class CollectionReport:
         out: the HDF5 file.
         tasks: task id → :class:`TaskCounts`.
         wall_time_s: total seconds.
-        physics_time_s: seconds of phase 1 (expert rollouts).
-        render_time_s: seconds of phase 2 (re-rendering and writing).
-        workers: rendering processes.
+        physics_time_s: worker seconds in expert rollouts (summed over the workers).
+        render_time_s: worker seconds re-rendering the successful episodes (summed).
+        workers: collection processes.
     """
 
     out: Path
@@ -195,9 +202,9 @@ class CollectionReport:
                 f"{cnt.missing:>7}"
             )
         lines.append(
-            f"{self.out}: wall {self.wall_time_s:.1f} s (physics {self.physics_time_s:.1f} s, "
-            f"render+write {self.render_time_s:.1f} s), {self.workers} worker(s), "
-            f"{self.demos_per_minute:.1f} demos/min"
+            f"{self.out}: wall {self.wall_time_s:.1f} s, {self.workers} worker(s) (expert "
+            f"rollouts {self.physics_time_s:.1f} s, rendering {self.render_time_s:.1f} s, "
+            f"summed over the workers), {self.demos_per_minute:.1f} demos/min"
         )
         return "\n".join(lines)
 
@@ -208,7 +215,7 @@ class CollectionReport:
         return self.format_table()
 
 
-# --- phase 1: physics-only expert rollouts -------------------------------------------------
+# --- step 1 of a slot: physics-only expert rollouts -----------------------------------------
 
 
 #: ``ep_meta["action_labels"]`` of demos whose stored actions are the expert's clean actions
@@ -277,29 +284,68 @@ def _run_slot(
     return None, max_attempts
 
 
-# --- phase 2: re-rendering -----------------------------------------------------------------
+# --- the worker: one slot per job ----------------------------------------------------------
 
 
-class _Renderer:
-    """Rendering envs (one per task, made lazily) that turn an :class:`Episode` into frames."""
+@dataclass(frozen=True)
+class _Job:
+    """One demo slot to fill."""
+
+    task: str
+    episode: int
+    seed: int
+    noise: float
+    max_steps: int
+    max_attempts: int
+
+
+@dataclass
+class _SlotResult:
+    """What a worker returns for a :class:`_Job`: the episode and its observations (``None``
+    when every attempt failed), the failed attempts, and the seconds of both steps."""
+
+    job: _Job
+    failed: int
+    episode: Episode | None
+    steps: list[Observation] | None
+    physics_s: float
+    render_s: float
+
+
+class _Worker:
+    """Fills demo slots on one ``render=True`` env, that of the current task (the previous
+    task's env is closed when the task changes: each holds about 0.5 GB)."""
 
     def __init__(self, cameras: Sequence[str], image_size: int) -> None:
         self.cameras = tuple(cameras)
         self.image_size = image_size
-        self.envs: dict[str, TabletopTask] = {}
+        self._task: str | None = None
+        self._env: TabletopTask | None = None
 
     def env(self, task: str) -> TabletopTask:
-        if task not in self.envs:
+        if self._env is None or self._task != task:
+            self.close()
             from sir_pyg.envs.make_env import make_env
 
-            self.envs[task] = make_env(
+            self._env = make_env(
                 task, seed=0, cameras=self.cameras, image_size=self.image_size, render=True
             )
-        return self.envs[task]
+            self._task = task
+        return self._env
 
-    def render(self, ep: Episode) -> list[Observation]:
+    def run(self, job: _Job) -> _SlotResult:
+        env = self.env(job.task)
+        t0 = time.perf_counter()
+        ep, failed = _run_slot(
+            env, job.task, job.episode, job.seed, job.noise, job.max_steps, job.max_attempts
+        )
+        t1 = time.perf_counter()
+        steps = None if ep is None else self.render(env, ep)
+        return _SlotResult(job, failed, ep, steps, t1 - t0, time.perf_counter() - t1)
+
+    @staticmethod
+    def render(env: TabletopTask, ep: Episode) -> list[Observation]:
         """Observations at every saved state of ``ep`` (after ``reset(ep.seed)``)."""
-        env = self.env(ep.task)
         env.reset(seed=ep.seed, observe=False)
         out = []
         for state in ep.states:
@@ -308,53 +354,53 @@ class _Renderer:
         return out
 
     def close(self) -> None:
-        for env in self.envs.values():
-            env.close()
-        self.envs.clear()
+        if self._env is not None:
+            self._env.close()
+        self._env, self._task = None, None
 
 
-_WORKER: _Renderer | None = None
+_WORKER: _Worker | None = None
 
 
 def _init_worker(cameras: Sequence[str], image_size: int) -> None:
     global _WORKER
     ensure_gl_backend()
-    _WORKER = _Renderer(cameras, image_size)
+    _WORKER = _Worker(cameras, image_size)
 
 
-def _render_job(ep: Episode) -> tuple[Episode, list[Observation]]:
+def _worker_job(job: _Job) -> _SlotResult:
     assert _WORKER is not None, "worker not initialised"
-    return ep, _WORKER.render(ep)
+    return _WORKER.run(job)
 
 
-def _rendered(
-    episodes: list[Episode], cameras: Sequence[str], image_size: int, workers: int
-) -> Iterator[tuple[Episode, list[Observation]]]:
-    """``(episode, observations)`` in the order of ``episodes``."""
-    if not episodes:
+def _slot_results(
+    jobs: list[_Job], cameras: Sequence[str], image_size: int, workers: int
+) -> Iterator[_SlotResult]:
+    """One :class:`_SlotResult` per job, in the order of ``jobs``."""
+    if not jobs:
         return
     if workers <= 1:
-        renderer = _Renderer(cameras, image_size)
+        worker = _Worker(cameras, image_size)
         try:
-            for ep in episodes:
-                yield ep, renderer.render(ep)
+            for job in jobs:
+                yield worker.run(job)
         finally:
-            renderer.close()
+            worker.close()
         return
     # A ProcessPoolExecutor, not a multiprocessing.Pool: a Pool silently replaces a worker
     # that dies (e.g. one that cannot re-import the parent's __main__), forever.
     executor = ProcessPoolExecutor(
-        min(workers, len(episodes)),
+        min(workers, len(jobs)),
         mp_context=mp.get_context("spawn"),
         initializer=_init_worker,
         initargs=(tuple(cameras), image_size),
     )
     try:
-        yield from executor.map(_render_job, episodes)
+        yield from executor.map(_worker_job, jobs)
     except BrokenProcessPool as err:
         raise RuntimeError(
-            f"a rendering worker process died ({err}); the demos written so far are kept, "
-            "re-run the same collection to continue (with workers=1 the rendering runs in "
+            f"a collection worker process died ({err}); the demos written so far are kept, "
+            "re-run the same collection to continue (with workers=1 the collection runs in "
             "this process, where its error shows)"
         ) from err
     finally:
@@ -461,13 +507,13 @@ def collect(
         tasks: task ids (``"all"`` for every task).
         demos_per_task: demo slots per task (``episode`` 0 .. ``demos_per_task-1``).
         seed: base seed (see :func:`episode_seed`). (default: ``0``)
-        workers: rendering processes; ``1`` renders in this process. (default: ``1``)
+        workers: collection processes; ``1`` collects in this process. (default: ``1``)
         cameras: cameras rendered per step. (default: the two fixed agent views)
         image_size: square image side. (default: ``128``)
         noise: std of the Gaussian noise added to the executed arm actions (DART-style; the
             stored labels stay the expert's clean actions). (default: ``0.0``)
         max_steps: control steps per attempt. (default: ``200``)
-        progress: tqdm bars on stderr for both phases. (default: ``True``)
+        progress: a tqdm bar on stderr. (default: ``True``)
         max_attempts: attempts per slot before it is left empty. (default: ``5``)
         compression: image compression of :class:`DemoWriter`. (default: ``"lzf"``)
         on_demo: called with ``(demo key, episode)`` after each demo is written.
@@ -477,7 +523,7 @@ def collect(
 
     Raises:
         ValueError: unknown task or camera, or a non-positive count/size.
-        RuntimeError: no headless GL backend, or a rendering worker process died (the
+        RuntimeError: no headless GL backend, or a collection worker process died (the
             demos written before are kept).
     """
     t0 = time.perf_counter()
@@ -516,59 +562,41 @@ def collect(
             else:
                 todo.append((task, i))
 
-    # Phase 1: physics only.
-    from sir_pyg.envs.make_env import make_env
-
-    episodes: list[Episode] = []
-    bar = _progress(len(todo), "expert rollouts", progress)
-    physics: dict[str, TabletopTask] = {}
-    try:
-        for task, i in todo:
-            if task not in physics:
-                physics[task] = make_env(task, seed=0, render=False, cameras=cams)
-            ep, failed = _run_slot(physics[task], task, i, seed, noise, max_steps, max_attempts)
-            report.tasks[task].failed += failed
-            if ep is None:
-                report.tasks[task].missing += 1
-            else:
-                episodes.append(ep)
-            bar.update(1)
-            bar.set_postfix_str(f"failed {report.failed}")
-    finally:
-        bar.close()
-        for env in physics.values():
-            env.close()
-    t1 = time.perf_counter()
-    report.physics_time_s = t1 - t0
-
-    # Phase 2: re-render in workers; this process alone writes, one flushed demo at a time.
-    bar = _progress(len(episodes), "rendering", progress)
+    jobs = [_Job(task, i, seed, noise, max_steps, max_attempts) for task, i in todo]
+    bar = _progress(len(jobs), "demos", progress)
     try:
         with DemoWriter(path, env_args=env_args, compression=compression) as writer:
-            for ep, steps in _rendered(episodes, cams, image_size, workers):
-                key = writer.append_demo(
-                    steps,
-                    ep.actions,
-                    ep.states,
-                    extra_meta={
-                        "episode": ep.episode,
-                        "attempt": ep.attempt,
-                        "seed": ep.seed,
-                        "base_seed": seed,
-                        "noise": noise,
-                        "action_labels": ACTION_LABELS,
-                        "collector": __name__,
-                    },
-                )
-                report.tasks[ep.task].written += 1
+            for res in _slot_results(jobs, cams, image_size, workers):
+                counts = report.tasks[res.job.task]
+                counts.failed += res.failed
+                report.physics_time_s += res.physics_s
+                report.render_time_s += res.render_s
+                ep = res.episode
+                if ep is None or res.steps is None:
+                    counts.missing += 1
+                else:
+                    key = writer.append_demo(
+                        res.steps,
+                        ep.actions,
+                        ep.states,
+                        extra_meta={
+                            "episode": ep.episode,
+                            "attempt": ep.attempt,
+                            "seed": ep.seed,
+                            "base_seed": seed,
+                            "noise": noise,
+                            "action_labels": ACTION_LABELS,
+                            "collector": __name__,
+                        },
+                    )
+                    counts.written += 1
+                    if on_demo is not None:
+                        on_demo(key, ep)
                 bar.update(1)
-                if on_demo is not None:
-                    on_demo(key, ep)
+                bar.set_postfix_str(f"failed {report.failed}")
     finally:
         bar.close()
-    t2 = time.perf_counter()
-    report.render_time_s = t2 - t1
-    report.wall_time_s = t2 - t0
+    report.wall_time_s = time.perf_counter() - t0
     return report
 
 
@@ -578,8 +606,9 @@ def collect(
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m sir_pyg.envs.collect",
-        description="Collect scripted-expert demos (physics-only rollouts, then parallel "
-        "re-rendering of the saved states) into a robomimic-layout HDF5 file. Resumable: "
+        description="Collect scripted-expert demos (per demo slot, in worker processes: a "
+        "physics-only expert rollout, then re-rendering of its saved states) into a "
+        "robomimic-layout HDF5 file. Resumable: "
         "re-run the same command to continue a killed run.",
     )
     p.add_argument("--out", type=Path, required=True, help="HDF5 file (created or continued)")
@@ -589,7 +618,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--demos-per-task", type=int, default=CLI_DEFAULT_DEMOS_PER_TASK)
     p.add_argument("--seed", type=int, default=0, help="base seed of the collection seeds")
     p.add_argument(
-        "--workers", type=int, default=min(2, os.cpu_count() or 1), help="rendering processes"
+        "--workers", type=int, default=min(2, os.cpu_count() or 1), help="collection processes"
     )
     p.add_argument("--cameras", nargs="+", default=list(DEFAULT_CAMERAS), choices=CAMERAS)
     p.add_argument("--image-size", type=int, default=128)

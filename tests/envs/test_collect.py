@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 from pathlib import Path
 from typing import Any
 
@@ -235,14 +236,14 @@ def test_sigkilled_cli_loses_no_finished_demo(tmp_path: Path) -> None:
     proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     assert proc.stderr is not None
     seen, deadline = b"", time.monotonic() + 240
-    while b"rendering:  33%" not in seen and time.monotonic() < deadline:
+    while b"demos:  33%" not in seen and time.monotonic() < deadline:
         chunk = os.read(proc.stderr.fileno(), 4096)
         if not chunk:
             break
         seen += chunk
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert b"rendering:  33%" in seen, seen.decode(errors="replace")[-2000:]
+    assert b"demos:  33%" in seen, seen.decode(errors="replace")[-2000:]
     with DemoReader(out) as r:
         n = len(r.demo_keys)
         assert 1 <= n < 3
@@ -325,7 +326,7 @@ def test_noisy_demos_are_marked_and_not_mixed_with_other_settings(tmp_path: Path
         assert len(r.demo_keys) == 1  # nothing was added
 
 
-def test_dying_render_workers_raise_instead_of_respawning(tmp_path: Path) -> None:
+def test_dying_collection_workers_raise_instead_of_respawning(tmp_path: Path) -> None:
     """Spawned workers cannot re-import a ``python -`` (stdin) main module and die at start;
     the collection must fail with a clear error, not respawn them forever."""
     pytest.importorskip("robosuite")
@@ -341,4 +342,65 @@ def test_dying_render_workers_raise_instead_of_respawning(tmp_path: Path) -> Non
         [sys.executable, "-"], input=script, capture_output=True, text=True, timeout=240
     )
     assert proc.returncode != 0
-    assert "RuntimeError: a rendering worker process died" in proc.stderr
+    assert "RuntimeError: a collection worker process died" in proc.stderr
+
+
+def test_expert_physics_is_the_same_with_and_without_a_renderer() -> None:
+    """The workers run the expert on their ``render=True`` env: its states and labels must
+    be those of a physics-only (``render=False``) env, bit for bit."""
+    pytest.importorskip("robosuite")
+    from sir_pyg.envs.make_env import make_env
+
+    episodes = []
+    for render in (False, True):
+        env = make_env("lift_red_cube", seed=0, render=render, cameras=CAMS[:1], image_size=SIZE)
+        try:
+            ep, failed = collect_mod._run_slot(env, "lift_red_cube", 0, 0, 0.2, 200, 5)
+        finally:
+            env.close()
+        assert ep is not None
+        episodes.append((ep, failed))
+    (a, fa), (b, fb) = episodes
+    assert (a.seed, a.attempt, fa) == (b.seed, b.attempt, fb)
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.actions, b.actions)
+
+
+class _CountingEnv:
+    """Stands in for a TabletopTask in :class:`collect._Worker`: records closes."""
+
+    def __init__(self, task: str, log: list[str]) -> None:
+        self.task, self.log = task, log
+
+    def close(self) -> None:
+        self.log.append(f"close {self.task}")
+
+
+def test_a_worker_keeps_only_the_env_of_its_current_task(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each offscreen-rendering env holds ~0.5 GB: a worker closes the previous task's env
+    before making the next one, and reuses the env while the task stays the same."""
+    # The package re-exports the function under the submodule's name: import the module.
+    make_env_mod = importlib.import_module("sir_pyg.envs.make_env")
+    log: list[str] = []
+
+    def fake_make_env(task: str, **kw: Any) -> _CountingEnv:
+        assert kw["render"] is True
+        log.append(f"make {task}")
+        return _CountingEnv(task, log)
+
+    monkeypatch.setattr(make_env_mod, "make_env", fake_make_env)
+    worker = collect_mod._Worker(CAMS, SIZE)
+    first = worker.env("lift_red_cube")
+    assert worker.env("lift_red_cube") is first
+    worker.env("lift_blue_cylinder")
+    worker.env("lift_red_cube")
+    worker.close()
+    worker.close()  # idempotent
+    assert log == [
+        "make lift_red_cube",
+        "close lift_red_cube",
+        "make lift_blue_cylinder",
+        "close lift_blue_cylinder",
+        "make lift_red_cube",
+        "close lift_red_cube",
+    ]
