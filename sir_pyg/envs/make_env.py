@@ -196,7 +196,9 @@ class TabletopTask:
         self.env.sim.forward()
 
     def close(self) -> None:
-        """Free the simulator and its renderer."""
+        """Free the simulator and its renderer (in this env's own GL context; see
+        :meth:`~sir_pyg.envs.tabletop.TabletopEnv.make_render_context_current`)."""
+        self.env.make_render_context_current()
         self.env.close()
 
 

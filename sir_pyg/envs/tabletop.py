@@ -441,10 +441,27 @@ class TabletopEnv(ManipulationEnv):
         T[:3, 3] = data.cam_xpos[cid]
         return K, T
 
-    def _tune_render_context(self) -> None:
-        ctx = self.sim._render_context_offscreen
+    def make_render_context_current(self) -> bool:
+        """Make this env's offscreen GL context the thread's current one; ``False`` when it
+        has no renderer.
+
+        robosuite makes a context current only when it creates it, renders into whichever
+        is current, and frees a closing env's GL objects in whichever is current (then
+        releases it). With several envs in one process, each must therefore be made current
+        before it renders and before it closes: otherwise closing one env deletes the
+        framebuffers of another, which then renders garbage (depth outside [0, 1],
+        robosuite's assertion; measured with EGL).
+        """
+        ctx = None if self.sim is None else self.sim._render_context_offscreen
         if ctx is None:
+            return False
+        ctx.gl_ctx.make_current()
+        return True
+
+    def _tune_render_context(self) -> None:
+        if not self.make_render_context_current():
             raise RuntimeError("this environment was created without an offscreen renderer")
+        ctx = self.sim._render_context_offscreen
         flags = ctx.scn.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -136,3 +137,29 @@ def test_step_without_observation_and_render_false() -> None:
             e.observation()
     finally:
         e.close()
+
+
+def test_closing_one_env_leaves_another_rendering_the_same() -> None:
+    """robosuite frees a closing env's GL objects in whichever context is current: without
+    making the closing env's own context current first, closing B deleted A's framebuffers
+    and A's next depth image fell outside [0, 1] (robosuite's assertion)."""
+    cam = "agentview_left"
+
+    def frame(e: TabletopTask) -> Any:
+        o = e.reset(seed=3)
+        assert o is not None
+        return o.cameras[cam]
+
+    a = make_env("lift_red_cube", seed=0, cameras=[cam], image_size=32)
+    try:
+        before = frame(a)
+        b = make_env("lift_blue_cylinder", seed=0, cameras=[cam], image_size=32)
+        frame(b)
+        frame(a)  # A renders last: its context is the current one when B closes
+        b.close()
+        after = frame(a)
+    finally:
+        a.close()
+    np.testing.assert_array_equal(after.rgb, before.rgb)
+    np.testing.assert_array_equal(after.depth, before.depth)
+    np.testing.assert_array_equal(after.segmentation, before.segmentation)
