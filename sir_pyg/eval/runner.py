@@ -103,8 +103,12 @@ RECORD_KEYS: tuple[str, ...] = (
     REC_FAILURE,
     REC_PLANS,
 )
-#: Environments kept open per process (least recently used ones are closed).
-ENV_CACHE_SIZE = 6
+#: Environments kept open per process (least recently used ones are closed). One: jobs come
+#: grouped by environment, and each robosuite env with an offscreen renderer holds about
+#: 0.5 GB that closing it does not all return (measured: a process that kept the five lift
+#: tasks' envs grew to 3.4 GB, one that closes on switching stays near 1.7 GB); re-making an
+#: env costs ~2.6 s per task and run.
+ENV_CACHE_SIZE = 1
 #: How often a worker may die outside an episode (start-up) before the run gives up.
 MAX_STARTUP_FAILURES = 3
 
@@ -215,6 +219,10 @@ class EnvPool:
             return self._envs[key]
         from sir_pyg.envs.make_env import make_env
 
+        # Free the evicted env's memory before the new env allocates its own.
+        while self._envs and len(self._envs) >= self.capacity:
+            _, old = self._envs.popitem(last=False)
+            old.close()
         task, distractors, horizon = key
         env = make_env(
             task,
@@ -226,9 +234,6 @@ class EnvPool:
             horizon=horizon,
         )
         self._envs[key] = env
-        while len(self._envs) > self.capacity:
-            _, old = self._envs.popitem(last=False)
-            old.close()
         return env
 
     def discard(self, key: tuple[str, int, int]) -> None:

@@ -319,6 +319,22 @@ class _RecordingEnv:
         return self._env.step(action, observe=observe)
 
 
+def test_env_pool_of_one_renders_after_switching_environments() -> None:
+    """With room for one env, switching (task, distractors) closes the old env before the
+    new one is made: closed afterwards, it freed the GL context the new env renders with
+    (depth outside [0, 1], robosuite's assertion; seen with capacity 1)."""
+    pool = runner.EnvPool(("agentview_left",), 32, capacity=1)
+    try:
+        for key in [(TASK, 0, HORIZON), (TASK, 2, HORIZON), (TASK, 0, HORIZON)]:
+            obs = pool.get(key).reset(seed=0, observe=True)
+            assert obs is not None and len(pool) == 1
+            depth = obs.cameras["agentview_left"].depth
+            assert np.isfinite(depth).all() and (depth > 0).all()
+    finally:
+        pool.close()
+    assert len(pool) == 0
+
+
 def test_replayed_expert_succeeds() -> None:
     from sir_pyg.envs.experts import run_expert_episode
 
