@@ -85,26 +85,11 @@ class ActionStats:
 
 
 def suite_tasks(names: tuple[str, ...] | list[str]) -> list[str]:
-    """Embedded-suite task ids from task ids, family names (``"lift"``) or ``"all"``."""
-    from sir_pyg.envs.tasks import FAMILIES, TASKS
+    """Embedded-suite task ids from task ids, family names (``"lift"``) or ``"all"``
+    (:func:`sir_pyg.envs.tasks.resolve_tasks`)."""
+    from sir_pyg.envs.tasks import resolve_tasks
 
-    out: list[str] = []
-    for name in names:
-        if name == "all":
-            ids = sorted(TASKS)
-        elif name in FAMILIES:
-            ids = sorted(t for t, spec in TASKS.items() if spec.family == name)
-        elif name in TASKS:
-            ids = [name]
-        else:
-            raise ValueError(
-                f"data.collect.tasks: unknown task or family {name!r}; families: "
-                f"{sorted(FAMILIES)}, tasks: {sorted(TASKS)}"
-            )
-        out.extend(t for t in ids if t not in out)
-    if not out:
-        raise ValueError("data.collect.tasks is empty")
-    return out
+    return resolve_tasks(names, what="data.collect.tasks")
 
 
 def split_demos(demos: list[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:

@@ -8,6 +8,15 @@
 from __future__ import annotations
 
 from sir_pyg.envs.make_env import CAMERAS, TabletopTask, make_env
-from sir_pyg.envs.tasks import FAMILIES, TASKS, TaskSpec, get_task
+from sir_pyg.envs.tasks import FAMILIES, TASKS, TaskSpec, get_task, resolve_tasks
 
-__all__ = ["CAMERAS", "FAMILIES", "TASKS", "TabletopTask", "TaskSpec", "get_task", "make_env"]
+__all__ = [
+    "CAMERAS",
+    "FAMILIES",
+    "TASKS",
+    "TabletopTask",
+    "TaskSpec",
+    "get_task",
+    "make_env",
+    "resolve_tasks",
+]

@@ -57,7 +57,7 @@ import os
 import sys
 import time
 import zlib
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -69,7 +69,7 @@ import numpy as np
 from sir_pyg.data.hdf5 import DemoReader, DemoWriter
 from sir_pyg.data.observation import Observation
 from sir_pyg.envs.make_env import CAMERAS, DEFAULT_CAMERAS, TabletopTask, ensure_gl_backend
-from sir_pyg.envs.tasks import TASKS, get_task
+from sir_pyg.envs.tasks import FAMILIES, TASKS, resolve_tasks
 
 __all__ = [
     "COLLECTION_SEED_OFFSET",
@@ -410,22 +410,6 @@ def _slot_results(
 # --- driver --------------------------------------------------------------------------------
 
 
-def resolve_tasks(tasks: Iterable[str]) -> list[str]:
-    """Task ids in order, without duplicates; ``"all"`` stands for every task.
-
-    Raises:
-        ValueError: an unknown task (from :func:`~sir_pyg.envs.tasks.get_task`), or none.
-    """
-    out: list[str] = []
-    for name in tasks:
-        for t in sorted(TASKS) if name == "all" else [get_task(name).name]:
-            if t not in out:
-                out.append(t)
-    if not out:
-        raise ValueError("no task given")
-    return out
-
-
 def existing_slots(out: str | os.PathLike[str]) -> set[tuple[str, int]]:
     """``(task, episode)`` slots of the demos already in ``out`` (empty if it is missing)."""
     return _existing(Path(out))
@@ -504,7 +488,7 @@ def collect(
 
     Args:
         out: the HDF5 file (created, or continued: slots already in it are skipped).
-        tasks: task ids (``"all"`` for every task).
+        tasks: task ids, family names (``"lift"``) or ``"all"``.
         demos_per_task: demo slots per task (``episode`` 0 .. ``demos_per_task-1``).
         seed: base seed (see :func:`episode_seed`). (default: ``0``)
         workers: collection processes; ``1`` collects in this process. (default: ``1``)
@@ -613,7 +597,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", type=Path, required=True, help="HDF5 file (created or continued)")
     p.add_argument(
-        "--tasks", nargs="+", default=["all"], help=f"task ids or 'all' ({', '.join(TASKS)})"
+        "--tasks",
+        nargs="+",
+        default=["all"],
+        help=f"task ids, family names ({', '.join(FAMILIES)}) or 'all' (tasks: {', '.join(TASKS)})",
     )
     p.add_argument("--demos-per-task", type=int, default=CLI_DEFAULT_DEMOS_PER_TASK)
     p.add_argument("--seed", type=int, default=0, help="base seed of the collection seeds")

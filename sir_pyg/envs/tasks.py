@@ -17,7 +17,7 @@ the simulator state. :data:`TASKS` holds every task of the default scene.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -202,3 +202,34 @@ def get_task(name: str) -> TaskSpec:
         return TASKS[name]
     except KeyError:
         raise ValueError(f"unknown task {name!r}; choose from {sorted(TASKS)}") from None
+
+
+def resolve_tasks(names: str | Iterable[str], what: str = "tasks") -> list[str]:
+    """Task ids, in order and without repeats, from task ids, family names (``"lift"``:
+    its tasks, sorted) and ``"all"`` (every task, sorted).
+
+    Args:
+        names: one name or several.
+        what: the setting the names come from, for the error messages. (default: ``"tasks"``)
+
+    Raises:
+        ValueError: no name, or an unknown one (listing the families and tasks).
+    """
+    items = [names] if isinstance(names, str) else list(names)
+    if not items:
+        raise ValueError(f"{what}: give at least one task id, family name or 'all'")
+    out: list[str] = []
+    for name in items:
+        if name == "all":
+            ids = sorted(TASKS)
+        elif name in FAMILIES:
+            ids = sorted(t for t, spec in TASKS.items() if spec.family == name)
+        elif name in TASKS:
+            ids = [name]
+        else:
+            raise ValueError(
+                f"{what}: unknown task or family {name!r}; families: {sorted(FAMILIES)}, "
+                f"tasks: {sorted(TASKS)}"
+            )
+        out.extend(t for t in ids if t not in out)
+    return out

@@ -74,7 +74,7 @@ from sir_pyg.constants import (
 from sir_pyg.envs.collect import COLLECTION_SEED_OFFSET
 from sir_pyg.envs.make_env import DEFAULT_CAMERAS, ensure_gl_backend
 from sir_pyg.envs.scene import DISTRACTOR_OBJECTS
-from sir_pyg.envs.tasks import FAMILIES, TASKS, get_task
+from sir_pyg.envs.tasks import FAMILIES, TASKS, get_task, resolve_tasks
 
 if TYPE_CHECKING:
     from sir_pyg.data.observation import Observation
@@ -892,23 +892,6 @@ def resolve_distractors(distractors: int | Sequence[int]) -> list[int]:
     return list(dict.fromkeys(int(d) for d in counts))
 
 
-def resolve_tasks(tasks: str | Sequence[str]) -> list[str]:
-    """Task ids in order without repeats (``"all"`` → every task).
-
-    Raises:
-        ValueError: no task, or an unknown id (listing the choices).
-    """
-    names = [tasks] if isinstance(tasks, str) else list(tasks)
-    if not names:
-        raise ValueError("tasks: give at least one task id")
-    out: list[str] = []
-    for name in names:
-        for t in sorted(TASKS) if name == "all" else [get_task(name).name]:
-            if t not in out:
-                out.append(t)
-    return out
-
-
 def _progress(total: int, initial: int, enabled: bool) -> Any:
     from tqdm.auto import tqdm
 
@@ -948,7 +931,8 @@ def run(
     Args:
         agent_factory: picklable zero-argument callable returning a
             :class:`~sir_pyg.policies.base.RolloutAgent`; every worker calls it once.
-        tasks: task ids (``"all"`` for every task of :data:`~sir_pyg.envs.tasks.TASKS`).
+        tasks: task ids, family names (``"lift"``) or ``"all"``
+            (:func:`~sir_pyg.envs.tasks.resolve_tasks`).
         episodes: episodes per task and distractor count.
         seeds: the evaluation seeds (``episodes`` distinct integers in
             ``[0, 1_000_000)``, shared by every task). (default: ``range(episodes)``)

@@ -61,7 +61,7 @@ class RolloutEvaluation(pl.Callback):
     """Evaluate the policy by rollouts every ``every_n_epochs`` epochs and in testing.
 
     Args:
-        tasks: task ids (``"all"`` for every task).
+        tasks: task ids, family names (``"lift"``) or ``"all"``.
         episodes: episodes per task and distractor count. (default: ``10``)
         every_n_epochs: evaluate after validation epochs ``n-1, 2n-1, ...``. (default: ``1``)
         distractors: distractor count or counts. (default: ``0``)

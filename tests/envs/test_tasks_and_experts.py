@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from sir_pyg.envs.scene import SCENE_OBJECTS
-from sir_pyg.envs.tasks import FAMILIES, TASKS, get_task
+from sir_pyg.envs.tasks import FAMILIES, TASKS, get_task, resolve_tasks
 
 
 def test_every_object_has_a_lift_task_with_its_relevant_set() -> None:
@@ -36,3 +36,28 @@ def test_lift_expert_succeeds(task: str, seed: int) -> None:
         assert run_lift_episode(env, seed=seed)
     finally:
         env.close()
+
+
+def test_resolve_tasks_expands_families_and_all_in_order_without_repeats() -> None:
+    lift = resolve_tasks("lift")
+    assert lift == sorted(t for t in TASKS if t.startswith("lift_")) and len(lift) == 5
+    assert resolve_tasks(["lift_red_cube", "lift"]) == ["lift_red_cube"] + [
+        t for t in lift if t != "lift_red_cube"
+    ]
+    assert resolve_tasks(["topple", "all"])[:2] == [
+        "topple_blue_cylinder",
+        "topple_yellow_cylinder",
+    ]
+    assert sorted(resolve_tasks(["all", "stack"])) == sorted(TASKS)
+    assert {get_task(t).family for t in resolve_tasks(list(FAMILIES))} == set(FAMILIES)
+
+
+def test_resolve_tasks_errors_name_the_setting() -> None:
+    with pytest.raises(
+        ValueError, match=r"^rollout\.tasks: unknown task or family 'jump'; families"
+    ):
+        resolve_tasks(["lift", "jump"], what="rollout.tasks")
+    with pytest.raises(
+        ValueError, match=r"^tasks: give at least one task id, family name or 'all'"
+    ):
+        resolve_tasks([])

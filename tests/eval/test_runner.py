@@ -357,7 +357,7 @@ def test_replayed_expert_succeeds() -> None:
         ({"seeds": [0, 1_000_000]}, r"evaluation seed 1000000 is outside \[0, 1000000\)"),
         ({"seeds": [3, 3]}, "seeds must be distinct"),
         ({"seeds": [0]}, "seeds has 1 entries but episodes=2"),
-        ({"tasks": ["lift_purple_blob"]}, "unknown task 'lift_purple_blob'"),
+        ({"tasks": ["lift_purple_blob"]}, "unknown task or family 'lift_purple_blob'"),
         ({"tasks": []}, "tasks: give at least one task id"),
         ({"episodes": 0}, "episodes must be an integer >= 1"),
         ({"distractors": [0, 10]}, "distractors must be in 0..9, got 10"),
