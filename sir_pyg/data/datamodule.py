@@ -9,7 +9,7 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.utilities import rank_zero_info
+from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch import Tensor
 from torch.utils.data import Subset
 from torch_geometric.loader import DataLoader
@@ -205,11 +205,13 @@ class DemoDataModule(L.LightningDataModule):
             ensure_encoder(kind, path, self.data_path, dim, self.pretrain, list(sg.cameras))
 
     def _collect(self, tasks: list[str]) -> None:
-        from sir_pyg.envs.collect import collect
+        # In a process of its own, so the collection workers do not re-import this
+        # process's __main__ (the Lightning CLI): 1 GB less per worker (measured).
+        from sir_pyg.envs.collect import collect_in_subprocess
 
         col = self.collect
         assert col is not None
-        report = collect(
+        complete = collect_in_subprocess(
             self.data_path,
             tasks,
             col.demos_per_task,
@@ -221,7 +223,11 @@ class DemoDataModule(L.LightningDataModule):
             max_steps=col.max_steps,
             progress=self.progress,
         )
-        rank_zero_info(str(report))
+        if not complete:
+            rank_zero_warn(
+                f"{self.data_path}: some demo slots stayed empty after every attempt (see the "
+                "collection report above); training goes on with the demos collected"
+            )
 
     def __getstate__(self) -> dict[str, Any]:
         # The Trainer of an earlier fit is not part of the data module: Lightning attaches

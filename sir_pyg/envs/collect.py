@@ -54,6 +54,8 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
+import shlex
+import subprocess
 import sys
 import time
 import zlib
@@ -78,6 +80,7 @@ __all__ = [
     "TaskCounts",
     "check_collection_settings",
     "collect",
+    "collect_in_subprocess",
     "episode_seed",
     "main",
     "resolve_tasks",
@@ -582,6 +585,60 @@ def collect(
         bar.close()
     report.wall_time_s = time.perf_counter() - t0
     return report
+
+
+def collect_in_subprocess(
+    out: str | os.PathLike[str],
+    tasks: Sequence[str],
+    demos_per_task: int,
+    seed: int = 0,
+    workers: int = 1,
+    cameras: Sequence[str] = DEFAULT_CAMERAS,
+    image_size: int = 128,
+    noise: float = 0.0,
+    max_steps: int = 200,
+    max_attempts: int = 5,
+    progress: bool = True,
+) -> bool:
+    """:func:`collect` in a fresh ``python -m sir_pyg.envs.collect`` process (its progress
+    bar and report are passed through); ``True`` when every slot is filled.
+
+    Why a process of its own: spawned workers re-import the parent's ``__main__``. Under
+    ``lightning fit`` that is the whole CLI (torch, Lightning, PyG, the model), and each
+    collection worker grew to 2.5 GB instead of 1.5 GB under the collector's own CLI
+    (measured in ``make train``; 6.8 GB in all, over the 6 GB budget).
+
+    Raises:
+        RuntimeError: the collection failed or was killed; the message carries its last
+            error line and the command (the demos written before are kept: run it again).
+    """
+    argv = [sys.executable, "-m", __name__, "--out", os.fspath(out), "--tasks", *tasks]
+    argv += ["--demos-per-task", str(demos_per_task), "--seed", str(seed)]
+    argv += ["--workers", str(workers), "--cameras", *cameras, "--image-size", str(image_size)]
+    argv += ["--noise", repr(float(noise)), "--max-steps", str(max_steps)]
+    argv += ["--max-attempts", str(max_attempts)] + ([] if progress else ["--no-progress"])
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE)
+    assert proc.stderr is not None
+    tail = b""
+    sink = getattr(sys.stderr, "buffer", None)
+    while chunk := os.read(proc.stderr.fileno(), 1 << 16):  # as it comes (tqdm's \r)
+        if sink is not None:
+            sink.write(chunk)
+            sink.flush()
+        else:
+            sys.stderr.write(chunk.decode(errors="replace"))
+        tail = (tail + chunk)[-8192:]
+    code = proc.wait()
+    if code in (0, 1):  # 1: some slots stayed empty after max_attempts (in the report)
+        return code == 0
+    lines = [ln.strip() for ln in tail.decode(errors="replace").replace("\r", "\n").splitlines()]
+    errors = [ln for ln in lines if "error:" in ln or "Error" in ln]
+    why = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
+    detail = f": {errors[-1]}" if errors else ""
+    raise RuntimeError(
+        f"demo collection into {os.fspath(out)!r} failed ({why}){detail}; command: "
+        f"{shlex.join(argv)} (the demos written so far are kept; run it again to continue)"
+    )
 
 
 # --- CLI -----------------------------------------------------------------------------------

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from sir_pyg.data.datamodule import DemoCollection, DemoDataModule, suite_tasks
-from sir_pyg.data.hdf5 import DemoWriter
+from sir_pyg.data.hdf5 import DemoReader, DemoWriter
 from sir_pyg.data.synthetic import synthetic_observation
+from sir_pyg.envs.collect import collect_in_subprocess
 
 pytest.importorskip("robosuite")
 
@@ -52,3 +53,37 @@ def test_suite_tasks() -> None:
 def test_missing_file_without_collection_is_an_error(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="does not exist; collect it"):
         DemoDataModule(str(tmp_path / "none.hdf5")).prepare_data()
+
+
+def test_prepare_data_collects_missing_demos_in_its_own_process(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """The real collection, through ``python -m sir_pyg.envs.collect`` (its workers then do
+    not re-import the Lightning CLI): the file gets the demos, with the settings asked for."""
+    path = tmp_path / "demos.hdf5"
+    col = DemoCollection(
+        tasks=("lift_red_cube",), demos_per_task=1, workers=1, noise=0.1, image_size=32
+    )
+    dm = DemoDataModule(str(path), collect=col, progress=False)
+    dm.prepare_data()
+    assert "total" in capfd.readouterr().out  # the collector's report is passed through
+    with DemoReader(path) as r:
+        (key,) = r.demo_keys
+        meta = r.episode_meta(key)
+        assert meta.task == "lift_red_cube" and meta.raw["noise"] == 0.1
+        assert r.cameras(key) == tuple(dm.scene_graph.cameras)
+        frame = r.observation(key, 0).cameras[dm.scene_graph.cameras[0]]
+        assert frame.rgb.shape == (32, 32, 3)
+
+
+def test_failed_collection_process_raises_with_its_error_and_command(tmp_path: Path) -> None:
+    out = tmp_path / "demos.hdf5"
+    with pytest.raises(RuntimeError) as info:
+        collect_in_subprocess(out, ["lift_red_cube"], 1, image_size=0, progress=False)
+    msg = str(info.value)
+    assert f"demo collection into {str(out)!r} failed (exit code 2)" in msg
+    assert "error: image_size must be an integer >= 1, got 0" in msg
+    assert "-m sir_pyg.envs.collect --out" in msg and "--image-size 0" in msg
+    with pytest.raises(RuntimeError, match=r"failed \(exit code 2\): .*unknown task or family"):
+        collect_in_subprocess(out, ["lift_purple_blob"], 1, progress=False)
+    assert not out.exists()
