@@ -36,7 +36,7 @@ def test_episode_seeds_are_deterministic_and_disjoint_from_evaluation() -> None:
 
 
 def test_unknown_task_and_camera_are_clear_errors(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match="unknown task 'lift_purple_elephant'; choose from"):
+    with pytest.raises(ValueError, match="unknown task or family 'lift_purple_elephant'; families"):
         collect(tmp_path / "x.hdf5", ["lift_purple_elephant"], 1, progress=False)
     with pytest.raises(ValueError, match="unknown camera"):
         collect(tmp_path / "x.hdf5", ["lift_red_cube"], 1, cameras=("nope",), progress=False)

@@ -173,7 +173,7 @@ def test_gather_without_distributed_and_bad_arguments() -> None:
         RolloutEvaluation([TASK], every_n_epochs=0)
     with pytest.raises(ValueError, match="seed 2000000 is outside"):
         RolloutEvaluation([TASK], episodes=1, seeds=[2_000_000])
-    with pytest.raises(ValueError, match="unknown task 'nope'"):
+    with pytest.raises(ValueError, match="unknown task or family 'nope'; families"):
         RolloutEvaluation(["nope"])
     cb = RolloutEvaluation([TASK], episodes=1, **KW)
     with pytest.raises(AttributeError, match="has no agent_factory"):
