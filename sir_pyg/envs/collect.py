@@ -55,6 +55,7 @@ import argparse
 import multiprocessing as mp
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -587,6 +588,16 @@ def collect(
     return report
 
 
+def _die_with_parent() -> None:
+    """``preexec_fn`` (Linux): the kernel kills the collection process when the process
+    that started it dies, e.g. a trainer killed with ``kill -9`` (otherwise the orphan
+    would go on writing the file that a re-run then opens too)."""
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+
+
 def collect_in_subprocess(
     out: str | os.PathLike[str],
     tasks: Sequence[str],
@@ -617,17 +628,25 @@ def collect_in_subprocess(
     argv += ["--workers", str(workers), "--cameras", *cameras, "--image-size", str(image_size)]
     argv += ["--noise", repr(float(noise)), "--max-steps", str(max_steps)]
     argv += ["--max-attempts", str(max_attempts)] + ([] if progress else ["--no-progress"])
-    proc = subprocess.Popen(argv, stderr=subprocess.PIPE)
+    linux = sys.platform.startswith("linux")
+    proc = subprocess.Popen(
+        argv, stderr=subprocess.PIPE, preexec_fn=_die_with_parent if linux else None
+    )
     assert proc.stderr is not None
     tail = b""
     sink = getattr(sys.stderr, "buffer", None)
-    while chunk := os.read(proc.stderr.fileno(), 1 << 16):  # as it comes (tqdm's \r)
-        if sink is not None:
-            sink.write(chunk)
-            sink.flush()
-        else:
-            sys.stderr.write(chunk.decode(errors="replace"))
-        tail = (tail + chunk)[-8192:]
+    try:
+        while chunk := os.read(proc.stderr.fileno(), 1 << 16):  # as it comes (tqdm's \r)
+            if sink is not None:
+                sink.write(chunk)
+                sink.flush()
+            else:
+                sys.stderr.write(chunk.decode(errors="replace"))
+            tail = (tail + chunk)[-8192:]
+    except BaseException:  # interrupted here (Ctrl-C, an error): stop the collection too
+        proc.kill()
+        proc.wait()
+        raise
     code = proc.wait()
     if code in (0, 1):  # 1: some slots stayed empty after max_attempts (in the report)
         return code == 0

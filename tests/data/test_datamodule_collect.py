@@ -4,6 +4,11 @@ the scene-graph cache keyed on it, stay untouched) and names bad task lists."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -87,3 +92,45 @@ def test_failed_collection_process_raises_with_its_error_and_command(tmp_path: P
     with pytest.raises(RuntimeError, match=r"failed \(exit code 2\): .*unknown task or family"):
         collect_in_subprocess(out, ["lift_purple_blob"], 1, progress=False)
     assert not out.exists()
+
+
+def _collectors_of(out: Path) -> list[int]:
+    """Pids of the ``python -m sir_pyg.envs.collect --out <out>`` processes."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"sir_pyg.envs.collect" in argv and os.fsencode(out) in argv:
+            pids.append(int(entry.name))
+    return pids
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_collection_process_dies_with_the_process_that_started_it(tmp_path: Path) -> None:
+    """A trainer killed with ``kill -9`` must not leave its collection running: the orphan
+    would go on writing the file that a re-run opens too."""
+    out = tmp_path / "demos.hdf5"
+    script = (
+        "from sir_pyg.envs.collect import collect_in_subprocess\n"
+        f"collect_in_subprocess({str(out)!r}, ['lift'], 50, image_size=32, progress=False)\n"
+    )
+    parent = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while not _collectors_of(out) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert _collectors_of(out), "the collection process did not start"
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    deadline = time.monotonic() + 20
+    while _collectors_of(out) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = _collectors_of(out)
+    for pid in left:  # do not leave an orphan behind when the test fails
+        os.kill(pid, signal.SIGKILL)
+    assert left == []
