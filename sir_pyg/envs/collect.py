@@ -366,8 +366,12 @@ class _Worker:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(cameras: Sequence[str], image_size: int) -> None:
+def _init_worker(cameras: Sequence[str], image_size: int, parent: int) -> None:
     global _WORKER
+    if sys.platform.startswith("linux"):
+        # A pool worker whose parent was killed would wait for its next job forever (the
+        # job queue's write end stays open in the workers), holding ~1 GB (seen).
+        _die_with_parent(parent)
     ensure_gl_backend()
     _WORKER = _Worker(cameras, image_size)
 
@@ -397,7 +401,7 @@ def _slot_results(
         min(workers, len(jobs)),
         mp_context=mp.get_context("spawn"),
         initializer=_init_worker,
-        initargs=(tuple(cameras), image_size),
+        initargs=(tuple(cameras), image_size, os.getpid()),
     )
     try:
         yield from executor.map(_worker_job, jobs)
@@ -588,14 +592,19 @@ def collect(
     return report
 
 
-def _die_with_parent() -> None:
-    """``preexec_fn`` (Linux): the kernel kills the collection process when the process
-    that started it dies, e.g. a trainer killed with ``kill -9`` (otherwise the orphan
-    would go on writing the file that a re-run then opens too)."""
+def _die_with_parent(parent: int) -> None:
+    """Linux: have the kernel kill this process when ``parent`` (the process that started
+    it) dies, e.g. a trainer killed with ``kill -9``. Otherwise an orphaned collection
+    would go on writing the file that a re-run then opens too, and an orphaned pool worker
+    would wait for a job forever. Called in the child itself (``preexec_fn`` is unsafe in
+    a threaded parent), hence the check that ``parent`` is still its parent."""
     import ctypes
 
     pr_set_pdeathsig = 1
-    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
+    if ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL) != 0:
+        return  # not supported: carry on without
+    if os.getppid() != parent:  # the parent died before prctl took effect
+        os._exit(128 + signal.SIGKILL)
 
 
 def collect_in_subprocess(
@@ -628,10 +637,9 @@ def collect_in_subprocess(
     argv += ["--workers", str(workers), "--cameras", *cameras, "--image-size", str(image_size)]
     argv += ["--noise", repr(float(noise)), "--max-steps", str(max_steps)]
     argv += ["--max-attempts", str(max_attempts)] + ([] if progress else ["--no-progress"])
-    linux = sys.platform.startswith("linux")
-    proc = subprocess.Popen(
-        argv, stderr=subprocess.PIPE, preexec_fn=_die_with_parent if linux else None
-    )
+    if sys.platform.startswith("linux"):
+        argv += ["--parent-pid", str(os.getpid())]
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE)
     assert proc.stderr is not None
     tail = b""
     sink = getattr(sys.stderr, "buffer", None)
@@ -689,6 +697,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=200, help="control steps per attempt")
     p.add_argument("--max-attempts", type=int, default=5, help="attempts per demo slot")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    # Set by collect_in_subprocess (Linux): exit when that process dies.
+    p.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     return p
 
 
@@ -696,6 +706,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m sir_pyg.envs.collect``; prints the report table."""
     parser = _parser()
     args = parser.parse_args(argv)
+    if args.parent_pid is not None and sys.platform.startswith("linux"):
+        _die_with_parent(args.parent_pid)
     try:
         tasks = resolve_tasks(args.tasks)
     except ValueError as err:

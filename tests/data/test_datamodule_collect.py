@@ -109,28 +109,51 @@ def _collectors_of(out: Path) -> list[int]:
     return pids
 
 
+def _children_of(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        try:
+            stat = (entry / "stat").read_text() if entry.name.isdigit() else ""
+        except OSError:
+            continue
+        if stat and int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            out.append(int(entry.name))
+    return out
+
+
+def _alive(pids: list[int]) -> list[int]:
+    return [p for p in pids if Path(f"/proc/{p}").exists()]
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
-def test_collection_process_dies_with_the_process_that_started_it(tmp_path: Path) -> None:
-    """A trainer killed with ``kill -9`` must not leave its collection running: the orphan
-    would go on writing the file that a re-run opens too."""
+def test_collection_processes_die_with_the_process_that_started_them(tmp_path: Path) -> None:
+    """A trainer killed with ``kill -9`` must leave no collection behind: the orphan would
+    go on writing the file that a re-run opens too, and orphaned pool workers would wait
+    for their next job forever (~1 GB each, seen)."""
     out = tmp_path / "demos.hdf5"
     script = (
         "from sir_pyg.envs.collect import collect_in_subprocess\n"
-        f"collect_in_subprocess({str(out)!r}, ['lift'], 50, image_size=32, progress=False)\n"
+        f"collect_in_subprocess({str(out)!r}, ['lift'], 50, workers=2, image_size=32,"
+        " progress=False)\n"
     )
     parent = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.DEVNULL)
+    procs: list[int] = []
     try:
-        deadline = time.monotonic() + 60
-        while not _collectors_of(out) and time.monotonic() < deadline:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            collectors = _collectors_of(out)
+            procs = collectors + [w for c in collectors for w in _children_of(c)]
+            if len(procs) >= 3:  # the collection process and its two workers
+                break
             time.sleep(0.2)
-        assert _collectors_of(out), "the collection process did not start"
+        assert len(procs) >= 3, f"the collection did not start its workers: {procs}"
     finally:
         parent.send_signal(signal.SIGKILL)
         parent.wait()
     deadline = time.monotonic() + 20
-    while _collectors_of(out) and time.monotonic() < deadline:
+    while _alive(procs) and time.monotonic() < deadline:
         time.sleep(0.2)
-    left = _collectors_of(out)
-    for pid in left:  # do not leave an orphan behind when the test fails
+    left = _alive(procs)
+    for pid in left:  # do not leave orphans behind when the test fails
         os.kill(pid, signal.SIGKILL)
     assert left == []
