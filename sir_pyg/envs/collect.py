@@ -76,6 +76,7 @@ from sir_pyg.envs.tasks import FAMILIES, TASKS, resolve_tasks
 
 __all__ = [
     "COLLECTION_SEED_OFFSET",
+    "COLLECTOR",
     "CollectionReport",
     "Episode",
     "TaskCounts",
@@ -221,6 +222,10 @@ class CollectionReport:
 
 # --- step 1 of a slot: physics-only expert rollouts -----------------------------------------
 
+
+#: ``ep_meta["collector"]`` of the demos this module writes, and its CLI's module (not
+#: ``__name__``: that is ``"__main__"`` under ``python -m``).
+COLLECTOR = "sir_pyg.envs.collect"
 
 #: ``ep_meta["action_labels"]`` of demos whose stored actions are the expert's clean actions
 #: (executed with ``noise`` added when ``noise`` > 0).
@@ -578,7 +583,7 @@ def collect(
                             "base_seed": seed,
                             "noise": noise,
                             "action_labels": ACTION_LABELS,
-                            "collector": __name__,
+                            "collector": COLLECTOR,
                         },
                     )
                     counts.written += 1
@@ -632,7 +637,7 @@ def collect_in_subprocess(
         RuntimeError: the collection failed or was killed; the message carries its last
             error line and the command (the demos written before are kept: run it again).
     """
-    argv = [sys.executable, "-m", __name__, "--out", os.fspath(out), "--tasks", *tasks]
+    argv = [sys.executable, "-m", COLLECTOR, "--out", os.fspath(out), "--tasks", *tasks]
     argv += ["--demos-per-task", str(demos_per_task), "--seed", str(seed)]
     argv += ["--workers", str(workers), "--cameras", *cameras, "--image-size", str(image_size)]
     argv += ["--noise", repr(float(noise)), "--max-steps", str(max_steps)]

@@ -76,6 +76,7 @@ def test_prepare_data_collects_missing_demos_in_its_own_process(
         (key,) = r.demo_keys
         meta = r.episode_meta(key)
         assert meta.task == "lift_red_cube" and meta.raw["noise"] == 0.1
+        assert meta.raw["collector"] == "sir_pyg.envs.collect"  # not "__main__"
         assert r.cameras(key) == tuple(dm.scene_graph.cameras)
         frame = r.observation(key, 0).cameras[dm.scene_graph.cameras[0]]
         assert frame.rgb.shape == (32, 32, 3)
