@@ -26,8 +26,8 @@ demo at a time (:class:`~sir_pyg.data.hdf5.DemoWriter`): a killed run keeps ever
 demo. Both cores work from the first slot on (the expert rollouts used to run alone in the
 parent first, leaving the second core idle), and a worker keeps only the env of its current
 task: each robosuite env with an offscreen renderer holds about 0.5 GB, so a worker that
-kept one per task grew to 3.4 GB on the five lift tasks; it now stays near 1.7 GB, and the
-parent holds no env at all. The physics of a ``render=True`` env is the same, bit for bit,
+kept one per task grew to 3.4 GB on the five lift tasks; it now stays near 1.5-1.6 GB, and
+the parent holds no env at all. The physics of a ``render=True`` env is the same, bit for bit,
 as that of a ``render=False`` one (tested), and as fast when nothing is observed.
 
 Seeds: demo slot ``episode`` (``0 .. demos_per_task-1``) of ``task`` uses
@@ -373,10 +373,9 @@ _WORKER: _Worker | None = None
 
 def _init_worker(cameras: Sequence[str], image_size: int, parent: int) -> None:
     global _WORKER
-    if sys.platform.startswith("linux"):
-        # A pool worker whose parent was killed would wait for its next job forever (the
-        # job queue's write end stays open in the workers), holding ~1 GB (seen).
-        _die_with_parent(parent)
+    # A pool worker whose parent was killed would wait for its next job forever (the job
+    # queue's write end stays open in the workers), holding ~1 GB (seen).
+    _die_with_parent(parent)
     ensure_gl_backend()
     _WORKER = _Worker(cameras, image_size)
 
@@ -598,11 +597,14 @@ def collect(
 
 
 def _die_with_parent(parent: int) -> None:
-    """Linux: have the kernel kill this process when ``parent`` (the process that started
-    it) dies, e.g. a trainer killed with ``kill -9``. Otherwise an orphaned collection
-    would go on writing the file that a re-run then opens too, and an orphaned pool worker
-    would wait for a job forever. Called in the child itself (``preexec_fn`` is unsafe in
-    a threaded parent), hence the check that ``parent`` is still its parent."""
+    """Have the kernel kill this process when ``parent`` (the process that started it)
+    dies (Linux; a no-op elsewhere), e.g. a trainer killed with ``kill -9``. Otherwise an
+    orphaned collection would go on writing the file that a re-run then opens too, and an
+    orphaned pool worker would wait for a job forever. Called in the child itself
+    (``preexec_fn`` is unsafe in a threaded parent), hence the check that ``parent`` is
+    still its parent."""
+    if not sys.platform.startswith("linux"):
+        return
     import ctypes
 
     pr_set_pdeathsig = 1
@@ -641,9 +643,8 @@ def collect_in_subprocess(
     argv += ["--demos-per-task", str(demos_per_task), "--seed", str(seed)]
     argv += ["--workers", str(workers), "--cameras", *cameras, "--image-size", str(image_size)]
     argv += ["--noise", repr(float(noise)), "--max-steps", str(max_steps)]
-    argv += ["--max-attempts", str(max_attempts)] + ([] if progress else ["--no-progress"])
-    if sys.platform.startswith("linux"):
-        argv += ["--parent-pid", str(os.getpid())]
+    argv += ["--max-attempts", str(max_attempts), "--parent-pid", str(os.getpid())]
+    argv += [] if progress else ["--no-progress"]
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE)
     assert proc.stderr is not None
     tail = b""
@@ -702,7 +703,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=200, help="control steps per attempt")
     p.add_argument("--max-attempts", type=int, default=5, help="attempts per demo slot")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
-    # Set by collect_in_subprocess (Linux): exit when that process dies.
+    # Set by collect_in_subprocess: exit when that process dies (Linux).
     p.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     return p
 
@@ -711,7 +712,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``python -m sir_pyg.envs.collect``; prints the report table."""
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.parent_pid is not None and sys.platform.startswith("linux"):
+    if args.parent_pid is not None:
         _die_with_parent(args.parent_pid)
     try:
         tasks = resolve_tasks(args.tasks)
