@@ -4,7 +4,11 @@ Observations are the project's synthetic ray-cast scenes (a table, robot, grippe
 five cubes), prepared before timing; encoders have random weights (speed does not depend
 on them). Targets (issue "scene graphs"): label+boxes ≥ 2000, +crops ≥ 500, +points ≥ 300.
 Two rates per configuration: one frame at a time (``transform(frame)``, the control step)
-and ``--batch`` frames per call (``apply_many``, as the dataset builds its cache).
+and ``--batch`` frames per call (``apply_many``, as the dataset builds its cache), and
+the better of the two as a fraction of the target. The crop rows use the default ResNet8
+(stem max-pool: stages at 16/8/4 pixels); the ``no stem pool`` row is the same transform
+with ``ResNet8(stem_pool=False)`` (32/16/8 pixels, the encoder before the pool), in the
+same run.
 
     python benchmarks/bench_scene_graphs.py [--seconds 5] [--out results/scene_graphs.json]
 """
@@ -28,12 +32,14 @@ from sir_pyg.data.vocabulary import LabelVocabulary
 from sir_pyg.encoders.inference import resolve_precision
 
 RESULTS = Path(__file__).resolve().parent / "results" / "scene_graphs.json"
+# name: (modalities, views, crop encoder, target frames/s)
 CASES = {
-    "label+box, split": (("label", "box"), "split"),
-    "label+box, fusion": (("label", "box"), "fusion"),
-    "crop+box, split": (("box", "crop"), "split"),
-    "crop+box, fusion": (("box", "crop"), "fusion"),
-    "label+points, split": (("label", "points"), "split"),
+    "label+box, split": (("label", "box"), "split", "pooled", 2000),
+    "label+box, fusion": (("label", "box"), "fusion", "pooled", 2000),
+    "crop+box, split": (("box", "crop"), "split", "pooled", 500),
+    "crop+box, fusion": (("box", "crop"), "fusion", "pooled", 500),
+    "crop+box, split, no stem pool": (("box", "crop"), "split", "no_pool", 500),
+    "label+points, split": (("label", "points"), "split", "pooled", 300),
 }
 
 
@@ -60,15 +66,18 @@ def main() -> None:
     # Checkpoint paths, as the data module and the rollout agent pass them (the transforms
     # load them as inference copies: sir_pyg.encoders.inference).
     tmp = Path(tempfile.mkdtemp(prefix="bench_scene_graphs_"))
-    crop_encoder = str(save_encoder(ResNet8(embedding_dim=37), tmp / "crop.pt"))
+    crop_encoders = {
+        "pooled": str(save_encoder(ResNet8(embedding_dim=37), tmp / "crop.pt")),
+        "no_pool": str(save_encoder(ResNet8(embedding_dim=37, stem_pool=False), tmp / "c0.pt")),
+    }
     point_encoder = str(save_encoder(PointNetEncoder(embedding_dim=64), tmp / "points.pt"))
     frames = [synthetic_observation(seed=i, num_objects=5, size=128) for i in range(args.frames)]
     results = {}
-    for name, (mods, views) in CASES.items():
+    for name, (mods, views, crop, target) in CASES.items():
         transform = scene_graph_transform(
             mods,
             vocabulary=vocab,
-            crop_encoder=crop_encoder,
+            crop_encoder=crop_encoders[crop],
             point_encoder=point_encoder,
             views=views,
             encoder_precision=args.precision,
@@ -93,6 +102,8 @@ def main() -> None:
             "frames": count,
             "batched_frames_per_s": batched_rate,
             "batched_frames": batched,
+            "target_frames_per_s": target,
+            "fraction_of_target": max(rate, batched_rate) / target,
         }
         print(f"{name:>22}: {rate:8.1f} frames/s, {batched_rate:8.1f} batched", flush=True)
     shutil.rmtree(tmp)
@@ -108,10 +119,16 @@ def main() -> None:
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"meta": meta, "results": results}, indent=1))
-    print(f"\n| configuration | frames/s, one at a time | frames/s, {args.batch} per call |")
-    print("|---|---|---|")
+    print(
+        f"\n| configuration | frames/s, one at a time | frames/s, {args.batch} per call "
+        "| target | × target |"
+    )
+    print("|---|---|---|---|---|")
     for name, r in results.items():
-        print(f"| {name} | {r['frames_per_s']:.0f} | {r['batched_frames_per_s']:.0f} |")
+        print(
+            f"| {name} | {r['frames_per_s']:.0f} | {r['batched_frames_per_s']:.0f} "
+            f"| {r['target_frames_per_s']} | {r['fraction_of_target']:.2f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -24,7 +24,8 @@ __all__ = ["ResNet8"]
 
 @register_encoder
 class ResNet8(nn.Module):
-    r"""A ResNet8 crop encoder: a 3×3 stem, three stages of one torchvision
+    r"""A ResNet8 crop encoder: a 3×3 stem (by default followed by a 3×3 max-pool of
+    stride 2, as in torchvision's ResNets), three stages of one torchvision
     :class:`~torchvision.models.resnet.BasicBlock` each, global average pooling and a linear
     map to the embedding (1 + 3·2 + 1 = 8 weight layers).
 
@@ -32,9 +33,13 @@ class ResNet8(nn.Module):
         \mathbf{z} = \mathbf{W}\,\mathrm{GAP}\big(\mathrm{Stage}_3 \circ \mathrm{Stage}_2
             \circ \mathrm{Stage}_1 \circ \mathrm{Stem}(\mathbf{I})\big) + \mathbf{b}
 
-    The first stage keeps the stem's resolution, the next two halve it; with the default
-    :obj:`stem_stride=2` a 64×64 crop is seen at 32, 16 and 8 pixels (the CIFAR ResNet
-    resolutions). Any crop size works (global pooling); the paper's crops are 64×64.
+    The first stage keeps the stem's resolution, the next two halve it. With the defaults
+    (:obj:`stem_stride=2`, :obj:`stem_pool=True`) a 64×64 crop is seen at 16, 8 and 4
+    pixels, as torchvision's ResNets see their input at a quarter of its size: about
+    12.5 M multiply-adds per crop. Without the pool it is seen at 32, 16 and 8 pixels (the
+    CIFAR ResNet resolutions, 49 M multiply-adds, ≈ 3.4× slower on a 2-core CPU; the
+    checkpoints written before the option existed, which :meth:`from_config` rebuilds so).
+    Any crop size works (global pooling); the paper's crops are 64×64.
     BatchNorm is used throughout, so put the module in ``eval()`` mode (as
     :func:`~sir_pyg.encoders.load_encoder` does) for per-sample embeddings.
 
@@ -45,6 +50,8 @@ class ResNet8(nn.Module):
         widths (Sequence[int], optional): Channels of the stem/first stage and of each
             following stage; one :class:`BasicBlock` per entry. (default: :obj:`(32, 64, 128)`)
         stem_stride (int, optional): Stride of the stem convolution. (default: :obj:`2`)
+        stem_pool (bool, optional): Max-pool (3×3, stride 2) after the stem.
+            (default: :obj:`True`)
 
     Shapes:
         - **input:** crops :math:`(B, C, H, W)`, float in :math:`[0, 1]`
@@ -57,18 +64,25 @@ class ResNet8(nn.Module):
         embedding_dim: int = 37,
         widths: Sequence[int] = (32, 64, 128),
         stem_stride: int = 2,
+        stem_pool: bool = True,
     ) -> None:
         super().__init__()
         self.in_channels = check_positive_int("in_channels", in_channels)
         self.embedding_dim = check_positive_int("embedding_dim", embedding_dim)
         self.widths = check_widths("widths", widths)
         self.stem_stride = check_positive_int("stem_stride", stem_stride)
+        if not isinstance(stem_pool, bool):
+            raise ValueError(f"`stem_pool` must be a bool, got {stem_pool!r}")
+        self.stem_pool = stem_pool
 
-        self.stem = nn.Sequential(
+        stem: list[nn.Module] = [
             conv3x3(in_channels, self.widths[0], stride=stem_stride),
             nn.BatchNorm2d(self.widths[0]),
             nn.ReLU(inplace=True),
-        )
+        ]
+        if stem_pool:
+            stem.append(nn.MaxPool2d(kernel_size=3, stride=2, padding=1))
+        self.stem = nn.Sequential(*stem)
         blocks: list[nn.Module] = []
         inplanes = self.widths[0]
         for i, planes in enumerate(self.widths):
@@ -102,7 +116,16 @@ class ResNet8(nn.Module):
             "embedding_dim": self.embedding_dim,
             "widths": list(self.widths),
             "stem_stride": self.stem_stride,
+            "stem_pool": self.stem_pool,
         }
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any]) -> ResNet8:
+        r"""Rebuild from :meth:`config`. A config without ``stem_pool`` comes from a
+        checkpoint written before the option existed, when the stem had no pool: it is
+        rebuilt without one (its weights fit either way, so the default would silently give
+        other embeddings)."""
+        return cls(**{"stem_pool": False, **config})
 
     def forward(self, crops: Tensor) -> Tensor:
         r"""Embed a batch of crops.
@@ -122,5 +145,5 @@ class ResNet8(nn.Module):
         return (
             f"{self.__class__.__name__}(in_channels={self.in_channels}, "
             f"embedding_dim={self.embedding_dim}, widths={self.widths}, "
-            f"stem_stride={self.stem_stride})"
+            f"stem_stride={self.stem_stride}, stem_pool={self.stem_pool})"
         )

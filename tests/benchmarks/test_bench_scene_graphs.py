@@ -29,10 +29,16 @@ def test_tiny_run_writes_one_at_a_time_and_batched_rates(tmp_path: Path) -> None
         "label+box, fusion",
         "crop+box, split",
         "crop+box, fusion",
+        "crop+box, split, no stem pool",
         "label+points, split",
     }
     for name, row in rows.items():
         assert row["frames"] >= 1 and row["frames_per_s"] > 0, name
         assert row["batched_frames"] % 3 == 0 and row["batched_frames"] >= 3, name
         assert row["batched_frames_per_s"] > 0, name
+        best = max(row["frames_per_s"], row["batched_frames_per_s"])
+        assert row["fraction_of_target"] == best / row["target_frames_per_s"], name
+    assert rows["label+box, split"]["target_frames_per_s"] == 2000
+    assert rows["crop+box, split, no stem pool"]["target_frames_per_s"] == 500
     assert "| label+box, split |" in proc.stdout and "3 per call" in proc.stdout
+    assert "× target" in proc.stdout

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 import torch
@@ -43,9 +44,49 @@ def test_resnet8_shapes_and_structure() -> None:
         "embedding_dim": 5,
         "widths": [4, 8],
         "stem_stride": 1,
+        "stem_pool": True,
     }
-    assert repr(small) == "ResNet8(in_channels=1, embedding_dim=5, widths=(4, 8), stem_stride=1)"
+    assert repr(small) == (
+        "ResNet8(in_channels=1, embedding_dim=5, widths=(4, 8), stem_stride=1, stem_pool=True)"
+    )
     assert enc.double()(crops(2).double()).dtype == torch.float64
+
+
+def test_resnet8_stem_pool_sees_a_quarter_of_the_crop() -> None:
+    torch.manual_seed(0)
+    pooled, cifar = ResNet8().eval(), ResNet8(stem_pool=False).eval()
+    x = crops(2)
+    # Stage resolutions for a 64x64 crop: 16/8/4 with the pool, 32/16/8 without.
+    sizes = [tuple(stage(pooled.stem(x)).shape[-2:]) for stage in pooled.stages[:1]]
+    assert sizes == [(16, 16)] and pooled.stages(pooled.stem(x)).shape[-2:] == (4, 4)
+    assert cifar.stages(cifar.stem(x)).shape[-2:] == (8, 8)
+    # Same parameters either way (the pool has none): the weights of one fit the other.
+    assert pooled.state_dict().keys() == cifar.state_dict().keys()
+    cifar.load_state_dict(pooled.state_dict())
+    with torch.no_grad():
+        assert not torch.allclose(pooled(x), cifar(x))
+    with pytest.raises(ValueError, match="`stem_pool` must be a bool, got 1"):
+        ResNet8(stem_pool=1)  # type: ignore[arg-type]
+
+
+def test_resnet8_checkpoint_without_stem_pool_loads_without_pool(tmp_path: Path) -> None:
+    # Checkpoints written before `stem_pool` existed have no such key and no pool.
+    from sir_pyg.encoders import load_encoder, save_encoder
+
+    torch.manual_seed(0)
+    old = ResNet8(stem_pool=False).eval()
+    path = save_encoder(old, tmp_path / "old.pt")
+    checkpoint = torch.load(path, weights_only=True)
+    del checkpoint["meta"]["config"]["stem_pool"]
+    torch.save(checkpoint, path)
+    loaded = load_encoder(path, expected_class=ResNet8)
+    assert loaded.stem_pool is False  # type: ignore[union-attr]
+    x = crops(3)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(x), old(x), atol=0.0, rtol=0.0)
+    # And a new checkpoint keeps its pool.
+    new = load_encoder(save_encoder(ResNet8().eval(), tmp_path / "new.pt"))
+    assert new.stem_pool is True  # type: ignore[union-attr]
 
 
 @pytest.mark.parametrize("make", [ResNet8, ResNet18Encoder], ids=["resnet8", "resnet18"])
