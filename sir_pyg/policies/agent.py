@@ -95,12 +95,14 @@ class PolicyAgent:
         scene_graph: the data's observation transform settings (from training).
         text_encoder: goal encoder (name or instance; must be the one used in training).
         seed: seed of the action sampler (each :meth:`reset` restarts it). (default: ``0``)
-        compile: compile the action head's sampler with :func:`torch.compile`
-            (:meth:`Policy.compile_for_inference`) and the transform's frozen node encoders
+        compile: compile the action head's sampler and the scene-graph encoders with
+            :func:`torch.compile` (:meth:`Policy.compile_for_inference`) and the
+            transform's frozen node encoders
             (:meth:`~sir_pyg.data.transforms.EncodedViewTransform.compile_encoder`): about
-            2× faster sampling and ~1.5× faster crop features on CPU after a one-time
-            compilation (~80 s on 2 cores, seconds with a warm Inductor cache); for long
-            deployments, not short evaluations. (default: ``False``)
+            2× faster sampling, 2.5× faster graph encoding and ~1.5× faster crop features
+            on CPU after a one-time compilation (~2 min on 2 cores, less with a warm
+            Inductor cache); for long deployments, not short evaluations.
+            (default: ``False``)
     """
 
     def __init__(

@@ -199,6 +199,15 @@ class GraphObservationEncoder(ObservationEncoder):
             )
         return outs
 
+    def compile_for_inference(self, **options: Any) -> bool:
+        """Compile each (distinct) view encoder for inference
+        (:meth:`SceneGraphEncoder.compile_for_inference`); returns whether any is."""
+        compiled = False
+        for encoder in {id(e): e for e in self.encoders.values()}.values():
+            assert isinstance(encoder, SceneGraphEncoder)
+            compiled = encoder.compile_for_inference(**options) or compiled
+        return compiled
+
     def __repr__(self) -> str:
         return (
             f"{self.__class__.__name__}({self.in_channels}, views={self.views}, "

@@ -181,14 +181,19 @@ class Policy(nn.Module):
         self._queue.clear()
 
     def compile_for_inference(self, **options: Any) -> bool:
-        """Compile the action head's sampler for inference when the head supports it
-        (:meth:`DiffusionHead.compile_sampler`); returns whether it does. Training is not
-        affected."""
+        """Compile for inference what supports it: the action head's sampler
+        (:meth:`DiffusionHead.compile_sampler`) and the scene-graph encoders
+        (:meth:`GraphObservationEncoder.compile_for_inference`); returns whether anything
+        is compiled. Training is not affected."""
+        compiled = False
         compile_sampler = getattr(self.head, "compile_sampler", None)
-        if compile_sampler is None:
-            return False
-        compile_sampler(**options)
-        return True
+        if compile_sampler is not None:
+            compile_sampler(**options)
+            compiled = True
+        compile_encoder = getattr(self.encoder, "compile_for_inference", None)
+        if compile_encoder is not None:
+            compiled = bool(compile_encoder(**options)) or compiled
+        return compiled
 
     def extra_repr(self) -> str:
         return (

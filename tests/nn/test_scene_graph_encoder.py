@@ -610,3 +610,52 @@ def test_repr_names_the_variant(variant: str) -> None:
     text = repr(make_encoder(variant))
     assert text.startswith("SceneGraphEncoder(")
     assert f"variant={variant!r}" in text
+
+
+# --- compiled inference -------------------------------------------------------------------------
+
+
+def _failing_backend(gm, example_inputs):  # type: ignore[no-untyped-def]
+    raise RuntimeError("no compiler on this machine")
+
+
+def test_compiled_encoder_falls_back_to_eager_with_a_warning() -> None:
+    enc = make_encoder(c.VARIANT_SIR).eval()
+    b = make_batch([4, 6], seed=1)
+    with torch.no_grad():
+        want = encode(enc, b)
+        assert not enc.compiled
+        assert enc.compile_for_inference(backend=_failing_backend) and enc.compiled
+        assert not any("compiled" in key for key in enc.state_dict())  # not part of the model
+        enc.train()  # training-mode calls stay eager: no warning, nothing given up
+        encode(enc, b)
+        assert enc.compiled
+        enc.eval()
+        with pytest.warns(RuntimeWarning, match="compiled encoder failed.*encoding eagerly"):
+            got = encode(enc, b)
+        assert not enc.compiled  # given up once, no warning on every call
+    torch.testing.assert_close(got.embedding, want.embedding)
+    torch.testing.assert_close(got.node_mask.mask, want.node_mask.mask)
+    torch.testing.assert_close(got.losses["grounding"], want.losses["grounding"])
+
+
+def test_random_variant_is_not_compiled() -> None:
+    enc = make_encoder(c.VARIANT_RANDOM).eval()
+    assert not enc.compile_for_inference(backend=_failing_backend) and not enc.compiled
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", [c.VARIANT_SIR, c.VARIANT_NONE])
+def test_compiled_encoder_equals_eager_on_graphs_of_any_size(variant: str) -> None:
+    enc = make_encoder(variant).eval()
+    batches = [make_batch(sizes, seed=i) for i, sizes in enumerate([[5], [3, 8], [2, 9, 4], [7]])]
+    with torch.no_grad():
+        want = [encode(enc, b) for b in batches]
+        assert enc.compile_for_inference()
+        got = [encode(enc, b) for b in batches]
+    assert enc.compiled  # no fallback
+    for w, g in zip(want, got):
+        torch.testing.assert_close(g.embedding, w.embedding, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(g.node_embedding, w.node_embedding, atol=1e-5, rtol=1e-5)
+        assert torch.equal(g.node_mask.mask, w.node_mask.mask)
+        torch.testing.assert_close(g.node_mask.weight, w.node_mask.weight)

@@ -77,15 +77,24 @@ def test_plan_on_a_real_observation() -> None:
     np.testing.assert_array_equal(chunk, again)  # reset restarts the sampler's seed
 
 
-def test_compiled_agent_compiles_the_diffusion_sampler_only() -> None:
+def test_compiled_agent_compiles_the_sampler_and_the_graph_encoder() -> None:
     m = module()
+    graph_encoders = set(m.policy.encoder.encoders.values())  # type: ignore[union-attr]
     assert not m.policy.head.compiled  # type: ignore[union-attr]
+    assert not any(e.compiled for e in graph_encoders)
     agent = PolicyAgent(m.policy, m.scene_graph, "hashing", compile=True)  # type: ignore[arg-type]
     assert agent.compiled and m.policy.head.compiled  # type: ignore[union-attr]
+    assert all(e.compiled for e in graph_encoders)
     assert "compiled=True" in repr(agent)
+    # The BC head has no compiled sampler; its graph encoder is still compiled.
     bc = PolicyModule(**{**dict(m.hparams), "head": "bc_transformer", "head_kwargs": {}})
-    assert not bc.policy.compile_for_inference()  # nothing to compile: stays eager
-    assert not PolicyAgent(bc.policy, m.scene_graph, "hashing", compile=True).compiled  # type: ignore[arg-type]
+    assert bc.policy.compile_for_inference()
+    assert all(e.compiled for e in bc.policy.encoder.encoders.values())  # type: ignore[union-attr]
+    # A random-variant graph encoder and the BC head: nothing to compile, stays eager.
+    graph = {**dict(m.hparams)["graph"], "variant": "random", "k": 2}
+    rnd = PolicyModule(**{**dict(bc.hparams), "graph": graph})
+    assert not rnd.policy.compile_for_inference()
+    assert not PolicyAgent(rnd.policy, m.scene_graph, "hashing", compile=True).compiled  # type: ignore[arg-type]
 
 
 def test_goal_size_mismatch_is_an_error() -> None:
