@@ -78,7 +78,8 @@ class Row:
     modalities: tuple[str, ...] | None = None  # None: the config's
     latency: bool = False
     train: bool = False
-    compile: bool = False  # PolicyAgent(compile=True): torch.compile of the head's sampler
+    compile: bool = False  # PolicyAgent(compile=True): the sampler and graph encoder compiled
+    policy_threads: int | None = None  # PolicyAgent(policy_threads=...); None: the process's
     precision: str | None = None  # scene_graph.encoder_precision; None: the config's
     fused_adamw: bool = True  # PolicyModule.build_optimizer's fused AdamW (False: the loop)
 
@@ -91,7 +92,13 @@ ROWS: dict[str, Row] = {
         precision="float32",
     ),
     "sir+compile": Row(
-        "sir: crop+box, diffusion (default), compiled sampler", latency=True, compile=True
+        "sir: crop+box, diffusion (default), compiled agent", latency=True, compile=True
+    ),
+    "sir+compile+policy1t": Row(
+        "sir: crop+box, diffusion (default), compiled agent, policy at 1 thread",
+        latency=True,
+        compile=True,
+        policy_threads=1,
     ),
     "sir+adamw_loop": Row(
         "sir: crop+box, diffusion (default), per-tensor AdamW loop",
@@ -252,10 +259,12 @@ def measure_latency(setup: Setup, row: Row, steps: int, warmup: int) -> dict[str
 
     sg = scene_graph_config(setup, row)
     module = build_module(setup, row, sg)
-    agent = PolicyAgent(module.policy, sg, setup.text, compile=row.compile)
+    agent = PolicyAgent(
+        module.policy, sg, setup.text, compile=row.compile, policy_threads=row.policy_threads
+    )
     frames = setup.observations
     start = time.perf_counter()
-    agent.plan(frames[0])  # compiles the sampler of a compiled agent
+    agent.plan(frames[0])  # compiles the sampler and graph encoder of a compiled agent
     first_ms = (time.perf_counter() - start) * 1e3
     for i in range(1, warmup):
         agent.plan(frames[i % len(frames)])
@@ -568,6 +577,8 @@ def main(argv: list[str] | None = None) -> None:
         if (kind == "latency" and ROWS[name].latency and not args.no_latency)
         or (kind == "train" and ROWS[name].train and not args.no_training)
     ]
+    # A row that pins the policy's threads to the process's own measures nothing new.
+    todo = [job for job in todo if ROWS[job[1]].policy_threads not in (job[2],)]
     done = {k for k, r in results.items() if not _note(r)}
     todo = [job for job in todo if "|".join(map(str, job)) not in done]
     meta = {

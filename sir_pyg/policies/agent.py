@@ -103,6 +103,17 @@ class PolicyAgent:
             on CPU after a one-time compilation (~2 min on 2 cores, less with a warm
             Inductor cache); for long deployments, not short evaluations.
             (default: ``False``)
+        policy_threads: CPU intra-op threads while the policy runs (graph encoder and
+            action head), set with :func:`torch.set_num_threads` for the call and restored
+            after it; the transform (the crop encoder's convolutions, which do gain from
+            more threads) keeps the process's setting. The policy's ops are small (~16
+            nodes, 10 action tokens), so on CPU a second thread costs more than it saves:
+            on 2 cores, with a compiled agent, 2 threads everywhere gave p50 21.4–25.6 ms
+            and ``policy_threads=1`` 19.5 ms (spinning OpenMP threads); with
+            ``OMP_WAIT_POLICY=PASSIVE`` the head alone took 20.7 ms at 2 threads and 8.6 ms
+            at 1. The setting is process-wide while it lasts: do not run other torch work
+            in parallel threads meanwhile. ``None`` leaves the threads alone.
+            (default: ``None``)
     """
 
     def __init__(
@@ -112,7 +123,17 @@ class PolicyAgent:
         text_encoder: TextEncoder | str = "minilm",
         seed: int = 0,
         compile: bool = False,
+        policy_threads: int | None = None,
     ) -> None:
+        if policy_threads is not None and (
+            isinstance(policy_threads, bool)
+            or not isinstance(policy_threads, int)
+            or policy_threads < 1
+        ):
+            raise ValueError(
+                f"`policy_threads` must be None or an int >= 1, got {policy_threads!r}"
+            )
+        self.policy_threads = policy_threads
         self.policy = policy.eval()
         self.compiled = policy.compile_for_inference() if compile else False
         self.config = scene_graph
@@ -155,7 +176,15 @@ class PolicyAgent:
             if isinstance(batch, dict)
             else batch.to(device)
         )
-        actions, enc = self.policy.plan(batch, generator=self._generator(device))
+        threads = torch.get_num_threads()
+        if self.policy_threads is not None and self.policy_threads != threads:
+            torch.set_num_threads(self.policy_threads)
+            try:
+                actions, enc = self.policy.plan(batch, generator=self._generator(device))
+            finally:
+                torch.set_num_threads(threads)
+        else:
+            actions, enc = self.policy.plan(batch, generator=self._generator(device))
         chunk = actions[0, : self.policy.n_action_steps].detach().cpu().numpy().astype(np.float64)
         return chunk, subgraphs(enc)
 
@@ -165,5 +194,6 @@ class PolicyAgent:
     def __repr__(self) -> str:
         return (
             f"{self.__class__.__name__}(views={self.config.views}, text={self.text.name!r}, "
-            f"compiled={self.compiled})"
+            f"compiled={self.compiled}"
+            + (f", policy_threads={self.policy_threads})" if self.policy_threads else ")")
         )

@@ -250,8 +250,8 @@ class PolicyModule(L.LightningModule):
 
 class AgentFactory:
     """Rebuilds a :class:`PolicyModule` from its hyperparameters and weights, and wraps its
-    policy in a :class:`~sir_pyg.policies.agent.PolicyAgent` (picklable); ``compile``
-    is the agent's (:class:`~sir_pyg.policies.agent.PolicyAgent`)."""
+    policy in a :class:`~sir_pyg.policies.agent.PolicyAgent` (picklable); ``compile`` and
+    ``policy_threads`` are the agent's (:class:`~sir_pyg.policies.agent.PolicyAgent`)."""
 
     def __init__(
         self,
@@ -259,6 +259,7 @@ class AgentFactory:
         state_dict: dict[str, Tensor],
         seed: int = 0,
         compile: bool = False,
+        policy_threads: int | None = None,
     ) -> None:
         if hparams.get("scene_graph") is None:
             raise ValueError(
@@ -269,6 +270,7 @@ class AgentFactory:
         self.state_dict = state_dict
         self.seed = seed
         self.compile = compile
+        self.policy_threads = policy_threads
 
     def module(self) -> PolicyModule:
         module = PolicyModule(**init_hparams(self.hparams))
@@ -285,7 +287,8 @@ class AgentFactory:
             module.scene_graph,
             module.text_encoder,
             seed=self.seed,
-            compile=getattr(self, "compile", False),  # factories pickled before the option
+            compile=getattr(self, "compile", False),  # factories pickled before the options
+            policy_threads=getattr(self, "policy_threads", None),
         )
 
 
@@ -340,11 +343,19 @@ def _tuples(d: dict[str, Any]) -> dict[str, Any]:
     return {k: conv(v) for k, v in d.items()}
 
 
-def load_agent(checkpoint: str, seed: int = 0, compile: bool = False) -> RolloutAgent:
-    """A rollout agent from a Lightning checkpoint of :class:`PolicyModule` (``compile``:
-    :class:`~sir_pyg.policies.agent.PolicyAgent`'s, for deployments: a one-time
-    compilation, then a faster control step)."""
+def load_agent(
+    checkpoint: str, seed: int = 0, compile: bool = False, policy_threads: int | None = None
+) -> RolloutAgent:
+    """A rollout agent from a Lightning checkpoint of :class:`PolicyModule` (``compile``
+    and ``policy_threads``: :class:`~sir_pyg.policies.agent.PolicyAgent`'s, for
+    deployments: a one-time compilation, then a faster control step)."""
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
     if "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
         raise ValueError(f"{checkpoint}: not a PolicyModule checkpoint (no hyper_parameters)")
-    return AgentFactory(ckpt["hyper_parameters"], ckpt["state_dict"], seed=seed, compile=compile)()
+    return AgentFactory(
+        ckpt["hyper_parameters"],
+        ckpt["state_dict"],
+        seed=seed,
+        compile=compile,
+        policy_threads=policy_threads,
+    )()

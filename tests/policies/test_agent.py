@@ -129,3 +129,51 @@ def test_rollout_with_an_agent_factory(tmp_path: Path) -> None:
         for sg in plan["views"].values():
             assert sum(sg["kept"]) == len(set(sg["names"]) & set(record["relevant"]))
     assert results.success_rate() == 0.0
+
+
+def test_policy_threads_apply_to_the_policy_only_and_are_restored() -> None:
+    from sir_pyg.envs.make_env import make_env
+
+    env = make_env("lift_red_cube", seed=3, image_size=64)
+    try:
+        obs = env.reset()
+    finally:
+        env.close()
+    assert obs is not None
+    m = module()
+    plain = PolicyAgent(m.policy, m.scene_graph, "hashing")  # type: ignore[arg-type]
+    want, _ = plain.plan(obs)
+    agent = PolicyAgent(m.policy, m.scene_graph, "hashing", policy_threads=1)  # type: ignore[arg-type]
+    assert "policy_threads=1" in repr(agent)
+    seen: list[int] = []
+    inner = m.policy.plan
+
+    def spy(*args, **kwargs):  # type: ignore[no-untyped-def]
+        seen.append(torch.get_num_threads())
+        return inner(*args, **kwargs)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        m.policy.plan = spy  # type: ignore[method-assign]
+        got, _ = agent.plan(obs)
+        assert seen == [1] and torch.get_num_threads() == 2  # restored after the call
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)  # same seed, same chunk
+
+        def fail(*args, **kwargs):  # type: ignore[no-untyped-def]
+            raise RuntimeError("policy failed")
+
+        m.policy.plan = fail  # type: ignore[method-assign]
+        with pytest.raises(RuntimeError, match="policy failed"):
+            agent.plan(obs)
+        assert torch.get_num_threads() == 2  # restored on errors too
+    finally:
+        del m.policy.plan
+        torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1.5, True, "1"])
+def test_bad_policy_threads_is_an_error(bad: object) -> None:
+    m = module()
+    with pytest.raises(ValueError, match="`policy_threads` must be None or an int >= 1"):
+        PolicyAgent(m.policy, m.scene_graph, "hashing", policy_threads=bad)  # type: ignore[arg-type]

@@ -81,6 +81,8 @@ def test_fit_then_checkpoint_gives_identical_actions(dm, tmp_path: Path) -> None
     # A deployment agent compiles its sampler (lazily, at the first plan: not run here).
     assert load_agent(str(ckpt), compile=True).compiled  # type: ignore[attr-defined]
     assert not loaded.compiled  # type: ignore[attr-defined]
+    assert load_agent(str(ckpt), policy_threads=1).policy_threads == 1  # type: ignore[attr-defined]
+    assert loaded.policy_threads is None  # type: ignore[attr-defined]
     # The module also loads with Lightning's own loader, weights_only (plain hparams).
     again = PolicyModule.load_from_checkpoint(str(ckpt), weights_only=True)
     assert again.policy.normalizer.fitted
