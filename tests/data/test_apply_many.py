@@ -9,12 +9,20 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+from torch_geometric.data import Data
+from torch_geometric.transforms import Compose
 
 from sir_pyg.data.hdf5 import DemoWriter
 from sir_pyg.data.observation import Observation
+from sir_pyg.data.scene_graph import fully_connected_edge_index, validate_scene_graph
 from sir_pyg.data.scene_graph_config import SceneGraphConfig
 from sir_pyg.data.synthetic import synthetic_observation
-from sir_pyg.data.transforms import AddCropFeatures, apply_many, scene_graph_transform
+from sir_pyg.data.transforms import (
+    AddCropFeatures,
+    BuildFusionGraph,
+    apply_many,
+    scene_graph_transform,
+)
 from sir_pyg.data.vocabulary import LabelVocabulary
 from sir_pyg.data.window_dataset import DemoWindowDataset
 from sir_pyg.encoders import PointNetEncoder, ResNet8, save_encoder
@@ -195,3 +203,152 @@ def test_batched_label_error_still_names_the_camera() -> None:
     transform = scene_graph_transform(("label", "box"), vocabulary=small, min_pixels=1)
     with pytest.raises(ValueError, match=r"camera 'left'.*cube"):
         apply_many(transform, frames)
+
+
+# --- Fusion builder: batched over frames vs a frame-by-frame reference --------------------
+
+
+def reference_fusion(data: dict, modalities: tuple[str, ...]) -> Data:
+    """The Fusion Graph of one frame, written frame by frame and view by view (the
+    builder's earlier implementation), as the reference for the batched builder."""
+    fields = {"label": "x_label", "box": "x_box", "crop": "x_crop", "points": "x_points"}
+    cams = list(data)
+    ids = torch.unique(torch.cat([data[cam].instance for cam in cams]))
+    n, v = int(ids.numel()), len(cams)
+    slot = [torch.searchsorted(ids, data[cam].instance) for cam in cams]
+    present = torch.zeros(n, v, dtype=torch.bool)
+    for j, s in enumerate(slot):
+        present[s, j] = True
+    names: list = [None] * n
+    relevant = torch.zeros(n, dtype=torch.bool)
+    label = torch.full((n,), -1, dtype=torch.long)
+    for cam, s in zip(cams, slot):
+        for i, name in zip(s.tolist(), data[cam].names):
+            names[i] = name
+        relevant[s] = data[cam].relevant
+        if "label" in data[cam]:
+            label[s] = data[cam].label
+    parts = []
+    if "label" in modalities:
+        onehot = torch.zeros(n, data[cams[0]].x_label.size(1))
+        for cam, s in zip(cams, slot):
+            onehot[s] = data[cam].x_label
+        parts.append(onehot)
+    for j, (cam, s) in enumerate(zip(cams, slot)):
+        parts.append(present[:, j : j + 1].float())
+        for m in (m for m in modalities if m != "label"):
+            feat = data[cam][fields[m]]
+            block = torch.zeros(n, feat.size(1))
+            block[s] = feat.float()
+            parts.append(block)
+    edge_index = fully_connected_edge_index(n)
+    g = Data(x=torch.cat(parts, dim=1), edge_index=edge_index)
+
+    def dist(p: torch.Tensor) -> torch.Tensor:
+        return (p[edge_index[0]] - p[edge_index[1]]).norm(dim=-1, keepdim=True).float()
+
+    if "points" in modalities:
+        pos = torch.zeros(n, 3)
+        for cam, s in zip(cams, slot):
+            pos[s] += data[cam].pos
+        g.pos = pos / present.sum(1, keepdim=True).clamp_min(1)
+        g.edge_attr = dist(g.pos)
+    elif "box" in modalities:
+        cols = []
+        for j, (cam, s) in enumerate(zip(cams, slot)):
+            centre = torch.zeros(n, 2)
+            centre[s] = data[cam].box_centre
+            both = (present[edge_index[0], j] & present[edge_index[1], j]).float().view(-1, 1)
+            cols += [dist(centre) * both, both]
+        g.edge_attr = torch.cat(cols, dim=1)
+    else:
+        g.edge_attr = torch.ones(edge_index.size(1), 1)
+    g.label, g.names, g.relevant = label, [str(x) for x in names], relevant
+    g.k = relevant.sum().clamp_min(1).view(1).long()
+    g.present = present
+    return g
+
+
+FUSION_MODALITIES = [
+    ("label", "box"),
+    ("label",),
+    ("box", "points"),
+    ("label", "box", "crop", "points"),
+]
+
+
+@pytest.mark.parametrize("modalities", FUSION_MODALITIES, ids="+".join)
+def test_fusion_batched_equals_frame_by_frame_reference(modalities: tuple[str, ...]) -> None:
+    torch.manual_seed(0)
+    frames = [synthetic_observation(seed=s, num_objects=3 + s % 3, size=64) for s in range(10)]
+    transform = scene_graph_transform(
+        modalities,
+        vocabulary=VOCAB,
+        crop_encoder=ResNet8(embedding_dim=8, widths=(8, 8, 8)).eval(),
+        point_encoder=PointNetEncoder(embedding_dim=8, hidden=(8, 8)).eval(),
+        views="fusion",
+        num_points=32,
+    )
+    builder = transform.transforms[-1]
+    assert isinstance(builder, BuildFusionGraph)
+    views = apply_many(Compose(transform.transforms[:-1]), frames)
+    batched = builder.forward_many(views)
+    assert not all(bool(g.present.all()) for g in batched)  # some object is missed by a view
+    for sample, got in zip(views, batched):
+        want = reference_fusion(sample, builder.modalities)
+        assert list(got.keys()) == list(want.keys())
+        for field in want.keys():  # noqa: SIM118
+            if isinstance(want[field], torch.Tensor):
+                assert got[field].dtype == want[field].dtype, field
+                assert torch.equal(got[field], want[field]), field
+            else:
+                assert got[field] == want[field], field
+        validate_scene_graph(got, where="fusion graph")
+
+
+def test_fusion_batched_fields_own_their_storage() -> None:
+    frames = [synthetic_observation(seed=s, num_objects=4, size=48) for s in range(3)]
+    transform = scene_graph_transform(("label", "box"), vocabulary=VOCAB, views="fusion")
+    graphs = apply_many(transform, frames)
+    for field in ("x", "edge_attr", "edge_index", "label", "relevant", "k", "present"):
+        for g in graphs:  # each field's buffer holds that graph's values only
+            assert g[field].untyped_storage().nbytes() == g[field].nbytes, field
+    graphs[0].x.add_(1)
+    again = apply_many(transform, frames)
+    assert torch.equal(graphs[1].x, again[1].x)
+
+
+def test_fusion_batched_frames_with_other_cameras_and_an_empty_frame() -> None:
+    two = synthetic_observation(seed=1, num_objects=3, size=48)
+    three = synthetic_observation(seed=2, num_objects=3, size=48, cameras=("left", "right", "top"))
+    transform = scene_graph_transform(("label", "box"), vocabulary=VOCAB, views="fusion")
+    mixed = apply_many(transform, [two, three, two])
+    assert [g.present.size(1) for g in mixed] == [2, 3, 2]
+    assert torch.equal(mixed[0].x, transform(two).x) and torch.equal(mixed[2].x, mixed[0].x)
+    builder = transform.transforms[-1]
+    views = apply_many(Compose(transform.transforms[:-1]), [two, two])
+    empty = {cam: view.clone() for cam, view in views[1].items()}
+    for view in empty.values():  # the second frame: no camera sees anything
+        keep = torch.zeros(view.instance.numel(), dtype=torch.bool)
+        for key, value in view.items():
+            if isinstance(value, torch.Tensor) and value.size(0) == keep.numel():
+                view[key] = value[keep]
+        view.names = []
+    with pytest.raises(ValueError, match=r"no object is visible in any of the cameras"):
+        builder.forward_many([views[0], empty])
+
+
+def test_fusion_batched_with_a_view_without_labels() -> None:
+    frames = [synthetic_observation(seed=s, num_objects=4, size=48) for s in range(3)]
+    transform = scene_graph_transform(("label", "box"), vocabulary=VOCAB, views="fusion")
+    views = apply_many(Compose(transform.transforms[:-1]), frames)
+    views = [{cam: view.clone() for cam, view in sample.items()} for sample in views]
+    for sample in views:  # labels on the left view only, and there not in the middle frame
+        del sample["right"].label
+    del views[1]["left"].label
+    builder = transform.transforms[-1]
+    for sample, got in zip(views, builder.forward_many(views)):
+        want = reference_fusion(sample, builder.modalities)
+        assert torch.equal(got.label, want.label) and torch.equal(got.x, want.x)
+    assert (builder.forward_many(views)[1].label == -1).all()
+    assert (builder.forward_many(views)[0].label >= 0).any()

@@ -99,7 +99,7 @@ def scene_graph_transform(
 def apply_many(transform: BaseTransform, samples: list[Any]) -> list[Any]:
     """Apply ``transform`` (a transform or a ``Compose``) to many samples, letting stages
     with a ``forward_many`` batch across all of them (the instance extraction, label,
-    box and encoder modalities, the Split-View builder). Equals
+    box and encoder modalities, the Split-View and Fusion builders). Equals
     ``[transform(s) for s in samples]``."""
     stages = transform.transforms if isinstance(transform, Compose) else [transform]
     for stage in stages:

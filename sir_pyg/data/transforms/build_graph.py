@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import itertools
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import torch
 from torch import Tensor
@@ -77,6 +77,11 @@ def _relevant_k_many(relevant: list[Tensor], sizes: list[int]) -> list[Tensor]:
         0, view_of, torch.cat(relevant).long()
     )
     return list(counts.clamp_min_(1).view(-1, 1).unbind(0))
+
+
+def _cat(tensors: list[Tensor], dim: int = 0) -> Tensor:
+    """``torch.cat`` that returns a lone tensor as it is (no copy)."""
+    return tensors[0] if len(tensors) == 1 else torch.cat(tensors, dim=dim)
 
 
 def _check_fields(view: ViewNodes | Data, camera: str, modalities: tuple[str, ...]) -> None:
@@ -186,69 +191,140 @@ class BuildFusionGraph(BaseTransform):
         self.validate = validate
 
     def forward(self, data: Views) -> Data:
-        cams = list(data)
-        for cam in cams:
-            _check_fields(data[cam], cam, self.modalities)
-        ids = torch.unique(torch.cat([data[cam].instance for cam in cams]))
-        n, v = int(ids.numel()), len(cams)
-        if n == 0:
-            raise ValueError(f"no object is visible in any of the cameras {cams}")
-        slot = [torch.searchsorted(ids, data[cam].instance) for cam in cams]
+        return self.forward_many([data])[0]
+
+    def forward_many(self, samples: list[Views]) -> list[Data]:
+        """:meth:`forward` of many samples with the same cameras, all frames' nodes handled
+        together: one sort for the node order, one scatter per view and field, one gather
+        for the edge features (samples with other cameras are built one by one). Each
+        output owns its storage."""
+        if not samples:
+            return []
+        cams = list(samples[0])
+        if any(list(sample) != cams for sample in samples[1:]):
+            return [self.forward_many([sample])[0] for sample in samples]
+        for sample in samples:
+            for cam in cams:
+                _check_fields(sample[cam], cam, self.modalities)
+        frames, v = len(samples), len(cams)
+        for sample in samples:
+            if all(sample[cam].instance.numel() == 0 for cam in cams):
+                raise ValueError(f"no object is visible in any of the cameras {cams}")
+        # Per camera, every frame's views in a row: instance ids, their frame, the view.
+        views = [[sample[cam] for sample in samples] for cam in cams]
+        instance = [[view.instance.long() for view in row] for row in views]
+        # One key per (frame, instance): the sorted unique keys are the nodes of all frames,
+        # frame by frame and, within a frame, by instance id (the order of `forward`).
+        if frames == 1:  # keys are the instance ids
+            key = [row[0] for row in instance]
+            ids = torch.unique(_cat(key))
+            size_list = [int(ids.numel())]
+        else:
+            flat = torch.cat([i for row in instance for i in row])
+            low, span = int(flat.min()), int(flat.max()) - int(flat.min()) + 1
+            key = [torch.cat([i + (f * span - low) for f, i in enumerate(row)]) for row in instance]
+            ids = torch.unique(torch.cat(key))
+            ends = torch.searchsorted(ids, torch.arange(1, frames + 1) * span).tolist()
+            size_list = [b - a for a, b in zip([0, *ends[:-1]], ends)]
+        n = int(ids.numel())
+        slot = [torch.searchsorted(ids, k) for k in key]
         present = torch.zeros(n, v, dtype=torch.bool)
         for j, s in enumerate(slot):
             present[s, j] = True
+        # The name, relevance and label of a node: from the last camera that sees it.
         names: list[str | None] = [None] * n
         relevant = torch.zeros(n, dtype=torch.bool)
         label = torch.full((n,), -1, dtype=torch.long)
-        for cam, s in zip(cams, slot):
-            view = data[cam]
-            for i, name in zip(s.tolist(), view[c.NAMES]):
+        for row, s in zip(views, slot):
+            for i, name in zip(s.tolist(), itertools.chain.from_iterable(w[c.NAMES] for w in row)):
                 names[i] = name
-            relevant[s] = view.relevant
-            if c.LABEL in view:
-                label[s] = view[c.LABEL]
+            relevant[s] = _cat([w.relevant for w in row])
+            labelled = [c.LABEL in w for w in row]
+            if all(labelled):
+                label[s] = _cat([w[c.LABEL] for w in row])
+            elif any(labelled):
+                seen = torch.cat(
+                    [torch.full((w.instance.numel(),), has) for w, has in zip(row, labelled)]
+                )
+                label[s[seen]] = _cat([w[c.LABEL] for w, has in zip(row, labelled) if has])
         parts: list[Tensor] = []
         if "label" in self.modalities:
-            width = data[cams[0]].x_label.size(1)
+            width = samples[0][cams[0]].x_label.size(1)
             onehot = torch.zeros(n, width)
-            for cam, s in zip(cams, slot):
-                onehot[s] = data[cam].x_label
+            for row, s in zip(views, slot):
+                onehot[s] = _cat([w.x_label for w in row])
             parts.append(onehot)
         per_view = [m for m in self.modalities if m != "label"]
-        for j, (cam, s) in enumerate(zip(cams, slot)):
-            view = data[cam]
+        for j, (row, s) in enumerate(zip(views, slot)):
             parts.append(present[:, j : j + 1].float())
             for m in per_view:
-                feat = view[_FIELD[m]]
+                feat = _cat([w[_FIELD[m]] for w in row])
                 block = torch.zeros(n, feat.size(1))
                 block[s] = feat.float()
                 parts.append(block)
         x = torch.cat(parts, dim=1)
-        edge_index = fully_connected_edge_index(n)
-        g = Data(x=x, edge_index=edge_index)
+        # Every frame's fully connected edges, as global node indices.
+        local = [fully_connected_edge_index(m) for m in size_list]
+        num_edges = [int(e.size(1)) for e in local]
+        offsets = itertools.accumulate(size_list[:-1], initial=0)
+        src, dst = _cat([e + o if o else e for e, o in zip(local, offsets)], dim=1)
+        pos: Tensor | None = None
         if "points" in self.modalities:
             pos = torch.zeros(n, 3)
-            for cam, s in zip(cams, slot):
-                pos[s] += data[cam][c.POS]
+            for row, s in zip(views, slot):
+                pos[s] += _cat([w[c.POS] for w in row])
             pos = pos / present.sum(1, keepdim=True).clamp_min(1)
-            g[c.POS] = pos
-            g.edge_attr = _distance_edges(pos, edge_index)
+            edge_attr = (pos[src] - pos[dst]).norm(dim=-1, keepdim=True).float()
         elif "box" in self.modalities:
             cols = []
-            for j, (cam, s) in enumerate(zip(cams, slot)):
+            for j, (row, s) in enumerate(zip(views, slot)):
                 centre = torch.zeros(n, 2)
-                centre[s] = data[cam].box_centre
-                both = (present[edge_index[0], j] & present[edge_index[1], j]).float().view(-1, 1)
-                cols += [_distance_edges(centre, edge_index) * both, both]
-            g.edge_attr = torch.cat(cols, dim=1)
+                centre[s] = _cat([w.box_centre for w in row])
+                both = (present[src, j] & present[dst, j]).float().view(-1, 1)
+                cols += [
+                    (centre[src] - centre[dst]).norm(dim=-1, keepdim=True).float() * both,
+                    both,
+                ]
+            edge_attr = torch.cat(cols, dim=1)
         else:
-            g.edge_attr = torch.ones(edge_index.size(1), 1)
-        g[c.LABEL] = label
-        g[c.NAMES] = [str(name) for name in names]
-        g[c.RELEVANT] = relevant
-        g[c.K] = _relevant_k(relevant)
-        g.present = present
-        return validate_scene_graph(g, where="fusion graph") if self.validate else g
+            edge_attr = torch.ones(src.numel(), 1)
+        if frames == 1:
+            k = relevant.sum().clamp_min(1).view(1).long()
+        else:
+            k = (
+                torch.zeros(frames, dtype=torch.long)
+                .index_add_(0, ids // span, relevant.long())
+                .clamp_min_(1)
+            )
+        fields = [x, edge_attr, label, relevant, present, pos]
+        if frames == 1:  # fresh tensors of this frame only
+            per_frame: Iterable[Sequence[Tensor | None]] = [fields]
+        else:  # clones, so that no output keeps the whole batch's storage alive (or pickles it)
+            sizes = [num_edges if i == 1 else size_list for i in range(len(fields))]
+            per_frame = zip(
+                *(
+                    [t.clone() for t in f.split(m)] if f is not None else [None] * frames
+                    for f, m in zip(fields, sizes, strict=True)
+                )
+            )
+        out: list[Data] = []
+        start = 0
+        for f, (x_f, attr_f, label_f, relevant_f, present_f, pos_f) in enumerate(per_frame):
+            count = size_list[f]
+            g = Data()  # item assignment, in the field order of a single-frame build
+            g[c.X] = x_f
+            g[c.EDGE_INDEX] = local[f]
+            if pos_f is not None:
+                g[c.POS] = pos_f
+            g[c.EDGE_ATTR] = attr_f
+            g[c.LABEL] = label_f
+            g[c.NAMES] = [str(name) for name in names[start : start + count]]
+            g[c.RELEVANT] = relevant_f
+            g[c.K] = k[f : f + 1].clone() if frames > 1 else k
+            g.present = present_f
+            start += count
+            out.append(validate_scene_graph(g, where="fusion graph") if self.validate else g)
+        return out
 
     def __repr__(self) -> str:
         return f"{self.__class__.__name__}(modalities={list(self.modalities)})"
