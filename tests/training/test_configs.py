@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from sir_pyg.cli import _model_class, main
@@ -125,3 +126,39 @@ def test_model_class_is_read_from_stacked_configs(tmp_path: Path) -> None:
     assert _model_class(["fit", "-c", str(CONF / "sir.yaml"), "-c", str(other)]) == "my.Module"
     assert _model_class(["fit", "--model", "a.B"]) == "a.B"
     assert _model_class(["fit"]) is None
+
+
+def test_ema_weight_averaging_as_documented(
+    tiny_demo_file: Path, tiny_crop_encoder: Path, tmp_path: Path
+) -> None:
+    """The EMA line of ``conf/sir.yaml``'s header works: the trained module ends with the
+    averaged weights, which differ from a plain run's with the same seed."""
+    from lightning.pytorch.callbacks import EMAWeightAveraging
+
+    header = (CONF / "sir.yaml").read_text()
+    ema = "--trainer.callbacks+=lightning.pytorch.callbacks.EMAWeightAveraging"
+    assert ema in header and "--trainer.callbacks.decay=0.999" in header
+    runs = {}
+    for name, extra in (("plain", []), ("ema", [ema, "--trainer.callbacks.decay=0.5"])):
+        args = tiny_args(tiny_demo_file, tiny_crop_encoder, tmp_path / name)
+        args[args.index("--trainer.fast_dev_run") + 1] = "3"  # 3 steps: an average of 3
+        cli = main([*args, *extra])
+        assert cli.trainer.state.finished
+        runs[name] = cli
+    callbacks = [cb for cb in runs["ema"].trainer.callbacks if isinstance(cb, EMAWeightAveraging)]
+    assert len(callbacks) == 1
+    parsed = [
+        cb["init_args"]
+        for cb in runs["ema"].config["fit"]["trainer"]["callbacks"]
+        if cb["class_path"].endswith("EMAWeightAveraging")
+    ]
+    assert parsed[0]["decay"] == 0.5
+    plain = runs["plain"].model.policy.state_dict()
+    averaged = runs["ema"].model.policy.state_dict()
+    average = callbacks[0]._average_model.module.policy.state_dict()
+    assert plain.keys() == averaged.keys()
+    for key in averaged:  # the module holds the average (weights, and buffers: use_buffers)
+        assert torch.equal(averaged[key], average[key]), key
+    assert any(
+        not torch.equal(plain[k], averaged[k]) for k in plain if plain[k].is_floating_point()
+    )
