@@ -49,6 +49,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
+from _machine import machine_info
 
 if TYPE_CHECKING:
     from sir_pyg.data.observation import Observation
@@ -583,7 +584,7 @@ def main(argv: list[str] | None = None) -> None:
     todo = [job for job in todo if "|".join(map(str, job)) not in done]
     meta = {
         "command": " ".join([Path(sys.argv[0]).name, *argv]),
-        "cpu_count": os.cpu_count(),
+        **machine_info(),
         "torch": torch.__version__,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
         "task": TASK,

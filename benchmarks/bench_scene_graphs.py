@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import torch
+from _machine import machine_info
 
 from sir_pyg.data.synthetic import synthetic_observation
 from sir_pyg.data.transforms import apply_many, scene_graph_transform
@@ -109,6 +110,7 @@ def main() -> None:
     shutil.rmtree(tmp)
     meta = {
         "command": " ".join(sys.argv),
+        **machine_info(),
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "(unset)"),
         "torch_threads": torch.get_num_threads(),
         "encoder_precision": args.precision,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -42,3 +43,24 @@ def test_tiny_run_writes_one_at_a_time_and_batched_rates(tmp_path: Path) -> None
     assert rows["crop+box, split, no stem pool"]["target_frames_per_s"] == 500
     assert "| label+box, split |" in proc.stdout and "3 per call" in proc.stdout
     assert "× target" in proc.stdout
+    assert payload["meta"]["cpu_count"] == os.cpu_count()  # which machine made the numbers
+    assert isinstance(payload["meta"].get("cpu_flags", []), list)
+
+
+def test_machine_info_reads_the_first_processor(tmp_path: Path) -> None:
+    sys.path.insert(0, str(SCRIPT.parent))
+    try:
+        from _machine import machine_info
+    finally:
+        sys.path.remove(str(SCRIPT.parent))
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(
+        "processor\t: 0\ncpu family\t: 23\nmodel\t\t: 1\nmodel name\t: AMD EPYC\n"
+        "cpu MHz\t\t: 1996.250\nflags\t\t: fpu sse avx2 fma\n\n"
+        "processor\t: 1\nmodel name\t: other\nflags\t\t: avx512f\n"
+    )
+    info = machine_info(cpuinfo)
+    assert info["cpu_model"] == "AMD EPYC" and info["cpu_family_model"] == "23/1"
+    assert info["cpu_mhz"] == 1996.25 and info["cpu_flags"] == ["avx2", "fma"]
+    assert machine_info(tmp_path / "missing")["cpu_count"] == os.cpu_count()
+    assert "cpu_model" not in machine_info(tmp_path / "missing")
