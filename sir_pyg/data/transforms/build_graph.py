@@ -210,7 +210,7 @@ class BuildFusionGraph(BaseTransform):
         for sample in samples:
             if all(sample[cam].instance.numel() == 0 for cam in cams):
                 raise ValueError(f"no object is visible in any of the cameras {cams}")
-        # Per camera, every frame's views in a row: instance ids, their frame, the view.
+        # Per camera, the views of every frame in a row, and their instance ids.
         views = [[sample[cam] for sample in samples] for cam in cams]
         instance = [[view.instance.long() for view in row] for row in views]
         # One key per (frame, instance): the sorted unique keys are the nodes of all frames,
@@ -221,7 +221,8 @@ class BuildFusionGraph(BaseTransform):
             size_list = [int(ids.numel())]
         else:
             flat = torch.cat([i for row in instance for i in row])
-            low, span = int(flat.min()), int(flat.max()) - int(flat.min()) + 1
+            low = int(flat.min())
+            span = int(flat.max()) - low + 1
             key = [torch.cat([i + (f * span - low) for f, i in enumerate(row)]) for row in instance]
             ids = torch.unique(torch.cat(key))
             ends = torch.searchsorted(ids, torch.arange(1, frames + 1) * span).tolist()
@@ -297,14 +298,14 @@ class BuildFusionGraph(BaseTransform):
                 .clamp_min_(1)
             )
         fields = [x, edge_attr, label, relevant, present, pos]
+        splits = [size_list, num_edges, size_list, size_list, size_list, size_list]
         if frames == 1:  # fresh tensors of this frame only
             per_frame: Iterable[Sequence[Tensor | None]] = [fields]
         else:  # clones, so that no output keeps the whole batch's storage alive (or pickles it)
-            sizes = [num_edges if i == 1 else size_list for i in range(len(fields))]
             per_frame = zip(
                 *(
                     [t.clone() for t in f.split(m)] if f is not None else [None] * frames
-                    for f, m in zip(fields, sizes, strict=True)
+                    for f, m in zip(fields, splits, strict=True)
                 )
             )
         out: list[Data] = []
