@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from sir_pyg.data.datamodule import ActionStats
+from sir_pyg.data.observation import Observation
 from sir_pyg.data.scene_graph_config import SceneGraphConfig
 from sir_pyg.policies.agent import PolicyAgent
 from sir_pyg.training import AgentFactory, PolicyModule
@@ -52,7 +53,8 @@ def module() -> PolicyModule:
     return m
 
 
-def test_plan_on_a_real_observation() -> None:
+def lift_observation() -> Observation:
+    """One real 64 × 64 observation of the embedded suite (``lift_red_cube``, seed 3)."""
     from sir_pyg.envs.make_env import make_env
 
     env = make_env("lift_red_cube", seed=3, image_size=64)
@@ -61,6 +63,11 @@ def test_plan_on_a_real_observation() -> None:
     finally:
         env.close()
     assert obs is not None
+    return obs
+
+
+def test_plan_on_a_real_observation() -> None:
+    obs = lift_observation()
     m = module()
     agent = PolicyAgent(m.policy, m.scene_graph, "hashing")  # type: ignore[arg-type]
     agent.reset()
@@ -132,14 +139,7 @@ def test_rollout_with_an_agent_factory(tmp_path: Path) -> None:
 
 
 def test_policy_threads_apply_to_the_policy_only_and_are_restored() -> None:
-    from sir_pyg.envs.make_env import make_env
-
-    env = make_env("lift_red_cube", seed=3, image_size=64)
-    try:
-        obs = env.reset()
-    finally:
-        env.close()
-    assert obs is not None
+    obs = lift_observation()
     m = module()
     plain = PolicyAgent(m.policy, m.scene_graph, "hashing")  # type: ignore[arg-type]
     want, _ = plain.plan(obs)
