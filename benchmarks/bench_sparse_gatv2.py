@@ -23,6 +23,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 RESULTS = Path(__file__).resolve().parent / "results" / "sparse_gatv2.json"
 
@@ -82,7 +83,7 @@ def _worker(impl: str, config: str, seconds: float, memory_cap_gb: float) -> dic
     edge_weight = node_weight[batch.edge_index[0]] * node_weight[batch.edge_index[1]]
 
     def make(i: int) -> torch.nn.Module:
-        kw = dict(heads=HEADS, concat=False, edge_dim=1)
+        kw: dict[str, Any] = {"heads": HEADS, "concat": False, "edge_dim": 1}
         if impl == "pyg":
             return GATv2Conv(HIDDEN, HIDDEN, **kw)
         return SparseGATv2(HIDDEN, HIDDEN, fast_path=impl.startswith("dense"), **kw)
