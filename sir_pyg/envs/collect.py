@@ -55,7 +55,6 @@ import argparse
 import multiprocessing as mp
 import os
 import shlex
-import signal
 import subprocess
 import sys
 import time
@@ -73,6 +72,7 @@ from sir_pyg.data.hdf5 import DemoReader, DemoWriter
 from sir_pyg.data.observation import Observation
 from sir_pyg.envs.make_env import CAMERAS, DEFAULT_CAMERAS, TabletopTask, ensure_gl_backend
 from sir_pyg.envs.tasks import FAMILIES, TASKS, resolve_tasks
+from sir_pyg.processes import die_with_parent
 
 __all__ = [
     "COLLECTION_SEED_OFFSET",
@@ -375,7 +375,7 @@ def _init_worker(cameras: Sequence[str], image_size: int, parent: int) -> None:
     global _WORKER
     # A pool worker whose parent was killed would wait for its next job forever (the job
     # queue's write end stays open in the workers), holding ~1 GB (seen).
-    _die_with_parent(parent)
+    die_with_parent(parent)
     ensure_gl_backend()
     _WORKER = _Worker(cameras, image_size)
 
@@ -596,24 +596,6 @@ def collect(
     return report
 
 
-def _die_with_parent(parent: int) -> None:
-    """Have the kernel kill this process when ``parent`` (the process that started it)
-    dies (Linux; a no-op elsewhere), e.g. a trainer killed with ``kill -9``. Otherwise an
-    orphaned collection would go on writing the file that a re-run then opens too, and an
-    orphaned pool worker would wait for a job forever. Called in the child itself
-    (``preexec_fn`` is unsafe in a threaded parent), hence the check that ``parent`` is
-    still its parent."""
-    if not sys.platform.startswith("linux"):
-        return
-    import ctypes
-
-    pr_set_pdeathsig = 1
-    if ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL) != 0:
-        return  # not supported: carry on without
-    if os.getppid() != parent:  # the parent died before prctl took effect
-        os._exit(128 + signal.SIGKILL)
-
-
 def collect_in_subprocess(
     out: str | os.PathLike[str],
     tasks: Sequence[str],
@@ -713,7 +695,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     if args.parent_pid is not None:
-        _die_with_parent(args.parent_pid)
+        die_with_parent(args.parent_pid)
     try:
         tasks = resolve_tasks(args.tasks)
     except ValueError as err:
