@@ -28,6 +28,7 @@ file; the flush happens once per demo, so that window is short.)
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
@@ -722,6 +723,39 @@ class DemoReader:
         cams = self._check_readable(demo, meta, cameras)
         return self._read_step(demo, self._step_index(demo, t), cams, meta, validate)
 
+    def observations(
+        self,
+        demo: str,
+        steps: Sequence[int],
+        cameras: Sequence[str] | None = None,
+        validate: bool = True,
+    ) -> list[Observation]:
+        """Read several steps of ``demo`` at once: :meth:`observation` of each, with one
+        read per stored dataset for all of them (steps in increasing, evenly spaced order
+        read one strided slice; others one row each). The cache build reads 32 steps per
+        call this way: ~30× fewer HDF5 calls than step by step, which cost more than the
+        label+box scene graphs themselves.
+
+        Args:
+            demo: the demo key.
+            steps: the steps, each ``0 <= t < num_steps(demo)`` (negative counts from the
+                end); in any order, repeats allowed.
+            cameras: the cameras to read (default: all, in stored order).
+            validate: check each with :func:`validate_observation`. (default: ``True``)
+
+        Returns:
+            One :class:`Observation` per entry of ``steps``, in that order.
+
+        Raises:
+            DemoFileError: as :meth:`observation`.
+            IndexError: a step out of range.
+        """
+        meta = self.episode_meta(demo)
+        cams = self._check_readable(demo, meta, cameras)
+        num = self.num_steps(demo)
+        rows = [self._step_index(demo, t, num) for t in steps]
+        return self._read_steps(demo, rows, cams, meta, validate)
+
     def iter_observations(
         self,
         demo: str,
@@ -756,8 +790,8 @@ class DemoReader:
 
         return generate()
 
-    def _step_index(self, demo: str, t: int) -> int:
-        T = self.num_steps(demo)
+    def _step_index(self, demo: str, t: int, num_steps: int | None = None) -> int:
+        T = self.num_steps(demo) if num_steps is None else num_steps
         if not isinstance(t, (int, np.integer)) or not -T <= t < T:
             raise IndexError(f"{self.path}: {demo} step {t} out of range (it has {T} steps)")
         return int(t) % T
@@ -811,25 +845,55 @@ class DemoReader:
         meta: EpisodeMeta,
         validate: bool,
     ) -> Observation:
+        return self._read_steps(demo, [t], cams, meta, validate)[0]
+
+    def _read_steps(
+        self,
+        demo: str,
+        ts: list[int],
+        cams: tuple[str, ...],
+        meta: EpisodeMeta,
+        validate: bool,
+    ) -> list[Observation]:
+        """Steps ``ts`` (in range), each dataset read once: a strided slice when ``ts`` is
+        increasing and evenly spaced (the usual case), else row by row."""
+        if not ts:
+            return []
         obs = self._obs_group(demo)
-        frames: dict[str, CameraFrame] = {}
-        for cam in cams:
-            keys = camera_keys(cam)
-            arrays = {name: np.asarray(obs[keys[name]][t]) for name in _FIELDS}
-            frames[cam] = CameraFrame(**arrays)
-        proprio = np.asarray(obs[c.OBS_PROPRIO][t]) if c.OBS_PROPRIO in obs else None
-        assert meta.task is not None
-        result = Observation(
-            cameras=frames,
-            id_to_name=dict(meta.id_to_name),
-            instruction=meta.instruction,
-            task=meta.task,
-            relevant=meta.relevant,
-            proprio=proprio,
+        gap = ts[1] - ts[0] if len(ts) > 1 else 1
+        rows = (
+            slice(ts[0], ts[-1] + 1, gap)
+            if gap > 0 and all(b - a == gap for a, b in itertools.pairwise(ts))
+            else None
         )
-        if validate:
-            validate_observation(result, where=f"{self.path} {demo} step {t}")
-        return result
+
+        def read(key: str) -> list[np.ndarray]:
+            ds = obs[key]
+            if rows is None:
+                return [np.asarray(ds[t]) for t in ts]
+            return list(np.asarray(ds[rows]))  # views of one array, one per step
+
+        fields = {cam: {name: read(camera_keys(cam)[name]) for name in _FIELDS} for cam in cams}
+        proprio = read(c.OBS_PROPRIO) if c.OBS_PROPRIO in obs else None
+        assert meta.task is not None
+        out = []
+        for i, t in enumerate(ts):
+            frames = {
+                cam: CameraFrame(**{name: arrays[i] for name, arrays in per_cam.items()})
+                for cam, per_cam in fields.items()
+            }
+            result = Observation(
+                cameras=frames,
+                id_to_name=dict(meta.id_to_name),
+                instruction=meta.instruction,
+                task=meta.task,
+                relevant=meta.relevant,
+                proprio=None if proprio is None else proprio[i],
+            )
+            if validate:
+                validate_observation(result, where=f"{self.path} {demo} step {t}")
+            out.append(result)
+        return out
 
     def close(self) -> None:
         """Close the file (idempotent)."""

@@ -217,6 +217,38 @@ def test_read_one_step(demo_file: Path) -> None:
             r.iter_observations("demo_1", stride=0)
 
 
+def test_read_many_steps_equals_step_by_step(demo_file: Path) -> None:
+    with DemoReader(demo_file) as r:
+        for demo, steps in (
+            ("demo_1", [0, 1, 2, 3]),  # one slice
+            ("demo_1", [1, 3]),  # one strided slice
+            ("demo_1", [3, 0, -1, 0]),  # any order, repeats, from the end: row by row
+            ("demo_0", [2]),
+            ("demo_2", [0, 1]),  # with proprio
+        ):
+            many = r.observations(demo, steps)
+            assert len(many) == len(steps)
+            for t, obs in zip(steps, many):
+                assert_obs_equal(r.observation(demo, t), obs)
+        only = r.observations("demo_1", [0, 2], cameras=["robot0_eye_in_hand"])
+        assert [tuple(o.cameras) for o in only] == [("robot0_eye_in_hand",)] * 2
+        assert r.observations("demo_1", []) == []
+        with pytest.raises(IndexError, match=r"demo_1 step 4 out of range"):
+            r.observations("demo_1", [0, 4])
+        with pytest.raises(DemoFileError, match="no demo 'demo_9'"):
+            r.observations("demo_9", [0])
+
+
+def test_read_many_steps_names_the_bad_step(demo_file: Path) -> None:
+    with h5py.File(demo_file, "r+") as f:  # corrupt one stored step behind the writer
+        f[c.HDF5_DATA]["demo_1"][c.HDF5_OBS][camera_keys(CAM)["depth"]][2, 0, 0] = np.nan
+    with DemoReader(demo_file) as r:
+        where = rf"{esc(demo_file)} demo_1 step 2 camera '{CAM}': `depth` has 1 invalid"
+        with pytest.raises(ObservationError, match=where):
+            r.observations("demo_1", [0, 1, 2, 3])
+        assert len(r.observations("demo_1", [0, 1, 2, 3], validate=False)) == 4
+
+
 # --- resumability and crash safety --------------------------------------------------------
 
 
