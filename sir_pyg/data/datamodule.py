@@ -127,6 +127,9 @@ class DemoDataModule(L.LightningDataModule):
             from the demos when set. (default: ``None``: they must exist)
         proprio: give the model proprioception (``proprio_dim`` > 0). (default: ``False``)
         progress: progress bars while collecting/processing. (default: ``True``)
+        build_workers: processes that build the scene-graph cache
+            (:class:`~sir_pyg.data.window_dataset.DemoWindowDataset`); ``0`` builds in
+            this process. (default: ``0``)
     """
 
     def __init__(
@@ -145,10 +148,17 @@ class DemoDataModule(L.LightningDataModule):
         pretrain: EncoderPretraining | None = None,
         proprio: bool = False,
         progress: bool = True,
+        build_workers: int = 0,
     ) -> None:
         super().__init__()
         if batch_size < 1:
             raise ValueError(f"data.batch_size must be >= 1, got {batch_size}")
+        if (
+            isinstance(build_workers, bool)
+            or not isinstance(build_workers, int)
+            or build_workers < 0
+        ):
+            raise ValueError(f"data.build_workers must be an int >= 0, got {build_workers!r}")
         self.data_path = Path(data_path)
         self.scene_graph = scene_graph or SceneGraphConfig()
         self.text_encoder = text_encoder
@@ -163,6 +173,7 @@ class DemoDataModule(L.LightningDataModule):
         self.pretrain = pretrain
         self.proprio = proprio
         self.progress = progress
+        self.build_workers = build_workers
         self.dataset: DemoWindowDataset | None = None
         self.train_demos: list[str] = []
         self.val_demos: list[str] = []
@@ -249,6 +260,7 @@ class DemoDataModule(L.LightningDataModule):
             stride=self.stride,
             cache_dir=self.cache_dir,
             progress=self.progress,
+            build_workers=self.build_workers,
         )
         self.train_demos, self.val_demos = split_demos(
             self.dataset.demos, self.val_fraction, self.seed

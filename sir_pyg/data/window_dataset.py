@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import copy
 import hashlib
+import multiprocessing
 import os
-from collections.abc import Sequence
+import pickle
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeAlias
+from typing import Any, TypeAlias, cast
 
 import numpy as np
 import torch
@@ -23,6 +28,7 @@ from sir_pyg.data.hdf5 import DemoReader
 from sir_pyg.data.observation import Observation
 from sir_pyg.data.scene_graph_config import SceneGraphConfig, source_fingerprint
 from sir_pyg.data.transforms import apply_many
+from sir_pyg.processes import die_with_parent
 from sir_pyg.text import TextEncoder, make_text_encoder
 from sir_pyg.text.base import EmbeddingCache
 
@@ -57,13 +63,15 @@ def with_sample_fields(
     """Copies of the transform's graph(s) with the graph-level fields every view carries:
     ``goal [1, G]``, ``proprio [1, P]`` (when given), ``action [1, T, Da]``,
     ``action_mask [1, T]`` and ``step [1]`` (training only). Shared by the dataset and the
-    rollout agent, so both build identical samples."""
+    rollout agent, so both build identical samples. The copies are shallow: ``out`` keeps
+    its fields, and its tensors are shared, not cloned (the collate into a batch or into
+    the cache copies them anyway; cloning took 15 % of a label+box cache build)."""
     views = {FUSION_KEY: out} if fusion else out
     if not isinstance(views, dict):
         raise TypeError(f"expected a dict of per-view graphs, got {type(out).__name__}")
     result: dict[str, Data] = {}
     for cam, g in views.items():
-        g = g.clone()
+        g = copy.copy(g)
         g[c.GOAL] = goal.view(1, -1).float()
         if proprio is not None:
             g[c.PROPRIO] = torch.as_tensor(np.asarray(proprio), dtype=torch.float32).view(1, -1)
@@ -77,6 +85,117 @@ def with_sample_fields(
             del g.present
         result[cam] = g
     return result[FUSION_KEY] if fusion else result
+
+
+@dataclass(frozen=True)
+class _DemoJob:
+    """How one demo's frames become training samples (sent to the build workers)."""
+
+    path: Path
+    config: SceneGraphConfig
+    chunk: int
+    stride: int
+    frames_per_batch: int
+
+    def run(
+        self, reader: DemoReader, transform: Compose, demo: str, goal: Tensor
+    ) -> list[tuple[int, dict[str, Data]]]:
+        """``(step, camera → sample)`` of every ``stride``-th step of ``demo`` (one key,
+        :data:`FUSION_KEY`, for a Fusion Graph); frames go through the transform in groups
+        of ``frames_per_batch``."""
+        fusion = self.config.single
+        actions = np.asarray(reader.actions(demo))
+        cams = list(self.config.cameras)
+        steps = list(range(0, reader.num_steps(demo), self.stride))
+        out: list[tuple[int, dict[str, Data]]] = []
+        for first in range(0, len(steps), self.frames_per_batch):
+            group = steps[first : first + self.frames_per_batch]
+            frames = reader.observations(demo, group, cameras=cams)
+            for t, frame, graphs in zip(
+                group, frames, self._transform(transform, frames, demo, group)
+            ):
+                window, valid = action_chunk(actions, t, self.chunk)
+                sample = with_sample_fields(
+                    graphs,
+                    fusion,
+                    goal,
+                    proprio=frame.proprio,
+                    action=window,
+                    action_mask=valid,
+                    step=t,
+                )
+                out.append((t, {FUSION_KEY: sample} if fusion else sample))
+        return out
+
+    def _transform(
+        self, transform: Compose, frames: list[Observation], demo: str, steps: list[int]
+    ) -> list[Any]:
+        """Graphs of many frames with the encoders batched across them; on bad input, find
+        the frame and raise naming file, demo and step."""
+        try:
+            return apply_many(transform, frames)
+        except ValueError:
+            for t, frame in zip(steps, frames):
+                try:
+                    transform(frame)
+                except ValueError as err:
+                    raise ValueError(f"{self.path} {demo} step {t}: {err}") from err
+            raise
+
+
+#: The build worker's job settings, open demo file and transform (set by its initializer).
+_BUILD_WORKER: tuple[_DemoJob, DemoReader, Compose] | None = None
+
+
+def _init_build_worker(job: _DemoJob, threads: int, parent: int) -> None:
+    global _BUILD_WORKER
+    die_with_parent(parent)  # no orphan left waiting for jobs after a `kill -9`
+    torch.set_num_threads(threads)
+    _BUILD_WORKER = (job, DemoReader(job.path), job.config.build_transform())
+
+
+def _build_demo(demo: str, goal: np.ndarray) -> bytes:
+    if _BUILD_WORKER is None:
+        raise RuntimeError("scene-graph build worker not initialised")
+    job, reader, transform = _BUILD_WORKER
+    # Tensors go back as numpy arrays, pickled here: the pool's pickler would send each
+    # tensor as a shared-memory file descriptor once torch.multiprocessing is imported (a
+    # demo's thousands of tensors ran out of them: "received 0 items of ancdata"), and
+    # plain pickles of tensors load at ~0.3 ms each (20× slower than arrays).
+    samples = job.run(reader, transform, demo, torch.from_numpy(goal))
+    plain = [
+        (t, {cam: {k: _to_array(v) for k, v in g.items()} for cam, g in views.items()})
+        for t, views in samples
+    ]
+    return pickle.dumps(plain, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _to_array(value: Any) -> Any:
+    if isinstance(value, Tensor) and value.dtype not in _NOT_NUMPY:
+        return value.numpy()
+    return value
+
+
+_NOT_NUMPY = (torch.bfloat16, torch.float8_e4m3fn, torch.float8_e5m2)
+
+
+def _samples_from_worker(payload: bytes) -> list[tuple[int, dict[str, Data]]]:
+    """Inverse of :func:`_build_demo`'s packing (the payload comes from our own worker)."""
+    return [
+        (
+            t,
+            {
+                cam: Data(
+                    **{
+                        k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v
+                        for k, v in fields.items()
+                    }
+                )
+                for cam, fields in views.items()
+            },
+        )
+        for t, views in pickle.loads(payload)
+    ]
 
 
 class DemoWindowDataset(Dataset):
@@ -105,6 +224,14 @@ class DemoWindowDataset(Dataset):
         progress: show a progress bar while processing. (default: ``True``)
         frames_per_batch: frames whose nodes go through the frozen encoders together.
             (default: ``32``)
+        build_workers: processes that build the cache, one demo per job (spawned; each
+            runs ``torch.get_num_threads() // build_workers`` threads); ``0`` builds in
+            this process. The samples are the same either way, and so is the cache key.
+            Label and box features gain almost 2× from 2 workers on 2 cores; crop features,
+            bound by the encoder's convolutions, ~15 %. As with spawned DataLoader
+            workers, a script that builds with workers needs the
+            ``if __name__ == "__main__":`` guard (the ``lightning`` command has it).
+            (default: ``0``)
     """
 
     def __init__(
@@ -117,9 +244,17 @@ class DemoWindowDataset(Dataset):
         cache_dir: str | Path | None = None,
         progress: bool = True,
         frames_per_batch: int = 32,
+        build_workers: int = 0,
     ) -> None:
         if chunk < 1 or stride < 1:
             raise ValueError(f"`chunk` and `stride` must be >= 1, got {chunk} and {stride}")
+        if (
+            isinstance(build_workers, bool)
+            or not isinstance(build_workers, int)
+            or build_workers < 0
+        ):
+            raise ValueError(f"`build_workers` must be an int >= 0, got {build_workers!r}")
+        self.build_workers = build_workers
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"demo file {str(self.path)!r} does not exist")
@@ -155,7 +290,6 @@ class DemoWindowDataset(Dataset):
         return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
 
     def _process(self, progress: bool) -> dict[str, Any]:
-        transform = self.config.build_transform()
         fusion = self.config.single
         graphs: dict[str, list[Data]] = {}
         demo_of: list[int] = []
@@ -165,37 +299,21 @@ class DemoWindowDataset(Dataset):
             if not demos:
                 raise ValueError(f"{self.path}: the file has no demo")
             metas = [reader.episode_meta(d) for d in demos]
-            cache = EmbeddingCache(self.text_encoder)
-            cache.add(m.instruction for m in metas)
-            total = sum(len(range(0, reader.num_steps(d), self.stride)) for d in demos)
-            bar = tqdm(total=total, desc=f"scene graphs {self.path.name}", disable=not progress)
-            for i, (demo, meta) in enumerate(zip(demos, metas)):
-                actions = np.asarray(reader.actions(demo))
-                goal = cache[meta.instruction].view(1, -1).float()
-                steps_of_demo = list(range(0, reader.num_steps(demo), self.stride))
-                for first in range(0, len(steps_of_demo), self.frames_per_batch):
-                    group = steps_of_demo[first : first + self.frames_per_batch]
-                    cams = list(self.config.cameras)
-                    frames = [reader.observation(demo, t, cameras=cams) for t in group]
-                    outputs = self._transform_frames(transform, frames, demo, group)
-                    for t, frame, out in zip(group, frames, outputs):
-                        window, valid = action_chunk(actions, t, self.chunk)
-                        sample = with_sample_fields(
-                            out,
-                            fusion,
-                            goal,
-                            proprio=frame.proprio,
-                            action=window,
-                            action_mask=valid,
-                            step=t,
-                        )
-                        views = {FUSION_KEY: sample} if fusion else sample
-                        for cam, g in views.items():
-                            graphs.setdefault(cam, []).append(g)
-                        demo_of.append(i)
-                        steps.append(t)
-                    bar.update(len(group))
+            lengths = [len(range(0, reader.num_steps(d), self.stride)) for d in demos]
+        cache = EmbeddingCache(self.text_encoder)
+        cache.add(m.instruction for m in metas)
+        goals = [cache[m.instruction].view(1, -1).float() for m in metas]
+        bar = tqdm(total=sum(lengths), desc=f"scene graphs {self.path.name}", disable=not progress)
+        try:
+            per_demo = self._build(demos, goals, lambda i: bar.update(lengths[i]))
+        finally:
             bar.close()
+        for i, samples in enumerate(per_demo):
+            for t, views in samples:
+                for cam, g in views.items():
+                    graphs.setdefault(cam, []).append(g)
+                demo_of.append(i)
+                steps.append(t)
         storage = {}
         for cam, items in graphs.items():
             data, slices = InMemoryDataset.collate(items)
@@ -212,20 +330,50 @@ class DemoWindowDataset(Dataset):
             "storage": storage,
         }
 
-    def _transform_frames(
-        self, transform: Compose, frames: list[Observation], demo: str, steps: list[int]
-    ) -> list[Any]:
-        """Graphs of many frames with the encoders batched across them; on bad input, find
-        the frame and raise naming file, demo and step."""
-        try:
-            return apply_many(transform, frames)
-        except ValueError:
-            for t, frame in zip(steps, frames):
-                try:
-                    transform(frame)
-                except ValueError as err:
-                    raise ValueError(f"{self.path} {demo} step {t}: {err}") from err
-            raise
+    def _build(
+        self, demos: list[str], goals: list[Tensor], done: Callable[[int], None]
+    ) -> list[list[tuple[int, dict[str, Data]]]]:
+        """Every demo's samples, in demo order, here or in :attr:`build_workers` processes
+        (one demo per job; ``done(i)`` after demo ``i``)."""
+        job = _DemoJob(self.path, self.config, self.chunk, self.stride, self.frames_per_batch)
+        if self.build_workers == 0:
+            transform = self.config.build_transform()
+            out = []
+            with DemoReader(self.path) as reader:
+                for i, (demo, goal) in enumerate(zip(demos, goals)):
+                    out.append(job.run(reader, transform, demo, goal))
+                    done(i)
+            return out
+        threads = max(1, torch.get_num_threads() // self.build_workers)
+        results: list[list[tuple[int, dict[str, Data]]] | None] = [None] * len(demos)
+        # Spawned, not forked: this process may hold OpenMP threads and a GL context.
+        with ProcessPoolExecutor(
+            self.build_workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_build_worker,
+            initargs=(job, threads, os.getpid()),
+        ) as pool:
+            futures = {
+                # goals as arrays: plain pickles, no shared-memory descriptors
+                pool.submit(_build_demo, d, g.numpy()): i
+                for i, (d, g) in enumerate(zip(demos, goals))
+            }
+            try:
+                for fut in as_completed(futures):
+                    i = futures[fut]
+                    try:
+                        results[i] = _samples_from_worker(fut.result())
+                    except BrokenProcessPool as err:
+                        raise RuntimeError(
+                            f"{self.path}: a scene-graph build worker died while processing "
+                            f"{demos[i]} (killed, or out of memory?); nothing was cached"
+                        ) from err
+                    done(i)
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+        return cast("list[list[tuple[int, dict[str, Data]]]]", results)
 
     def _load(self, payload: dict[str, Any]) -> None:
         if payload.get("version") != CACHE_VERSION:

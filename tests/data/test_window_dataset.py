@@ -56,6 +56,34 @@ def test_action_chunk_pads_with_last_action_and_masks() -> None:
     assert valid.all()
 
 
+@pytest.mark.parametrize("fusion", [False, True])
+def test_sample_fields_leave_the_transform_output_alone(fusion: bool) -> None:
+    from torch_geometric.data import Data
+
+    from sir_pyg.data.window_dataset import with_sample_fields
+
+    def graph() -> Data:
+        g = Data(x=torch.randn(3, 5), edge_index=torch.tensor([[0, 1], [1, 2]]))
+        if fusion:
+            g.present = torch.ones(3, 2, dtype=torch.bool)
+        return g
+
+    out = graph() if fusion else {"left": graph(), "right": graph()}
+    before = {k: dict(g.items()) for k, g in ({"fusion": out} if fusion else out).items()}
+    goal, proprio = torch.arange(4.0), np.arange(3, dtype=np.float64)
+    action, valid = np.ones((10, 2), np.float32), np.arange(10) < 7
+    sample = with_sample_fields(out, fusion, goal, proprio, action, valid, step=5)
+    views = {"fusion": sample} if fusion else sample
+    for cam, g in views.items():
+        assert torch.equal(g.goal, goal.view(1, 4)) and g.proprio.dtype == torch.float32
+        assert g.proprio.tolist() == [[0.0, 1.0, 2.0]] and g.action.shape == (1, 10, 2)
+        assert g.action_mask.tolist() == [valid.tolist()] and g.step.tolist() == [5]
+        assert "present" not in g and torch.equal(g.x, before[cam]["x"])
+    for cam, g in ({"fusion": out} if fusion else out).items():  # the input is untouched
+        assert set(g.keys()) == set(before[cam])
+        assert all(g[k] is v for k, v in before[cam].items())
+
+
 def test_windows_hold_the_graph_actions_and_goal(demo_file: Path) -> None:
     ds = make(demo_file, chunk=5)
     assert len(ds) == 4 * STEPS
@@ -159,6 +187,68 @@ def test_missing_file_and_bad_window_args(tmp_path: Path, demo_file: Path) -> No
         make(tmp_path / "nope.hdf5")
     with pytest.raises(ValueError, match="chunk"):
         make(demo_file, chunk=0)
+
+
+def _assert_same_samples(a: DemoWindowDataset, b: DemoWindowDataset, exact: bool) -> None:
+    assert (a.demos, a.views, len(a)) == (b.demos, b.views, len(b))
+    assert torch.equal(a.demo_of_sample, b.demo_of_sample) and torch.equal(a.steps, b.steps)
+    for i in range(len(a)):
+        for cam in a.views:
+            x, y = a.get_view(cam, i), b.get_view(cam, i)
+            assert x.keys() == y.keys()
+            for key, value in x.items():
+                if isinstance(value, torch.Tensor):
+                    assert value.dtype == y[key].dtype, (i, cam, key)
+                    if exact or not value.is_floating_point():
+                        assert torch.equal(value, y[key]), (i, cam, key)
+                    else:  # the crop encoder ran at another thread count there
+                        torch.testing.assert_close(value, y[key], rtol=1e-5, atol=1e-6)
+                else:
+                    assert value == y[key], (i, cam, key)
+
+
+def test_build_workers_build_the_same_cache(tmp_path: Path) -> None:
+    from sir_pyg.encoders import ResNet8, save_encoder
+
+    # Long demos: each worker result holds thousands of tensors.
+    demo_file = tmp_path / "long.hdf5"
+    with DemoWriter(demo_file) as writer:
+        for demo in range(3):
+            steps = [synthetic_observation(seed=demo, num_objects=3, size=48)] * 60
+            writer.append_demo(steps, np.random.default_rng(demo).normal(size=(60, 4)))
+
+    crop = str(save_encoder(ResNet8(embedding_dim=4, widths=(8, 8, 8)), tmp_path / "c.pt"))
+    with_crop = SceneGraphConfig(
+        **{**CONFIG.__dict__, "modalities": ("box", "crop"), "crop_encoder": crop, "crop_dim": 4}
+    )
+    for config, exact in ((CONFIG, True), (with_crop, False)):
+        here = make(demo_file, config, cache_dir=tmp_path / f"here{exact}")
+        pooled = make(demo_file, config, cache_dir=tmp_path / f"pool{exact}", build_workers=2)
+        # the worker count is not part of the key: either build serves the other
+        assert pooled.cache_file.name == here.cache_file.name
+        _assert_same_samples(here, pooled, exact)
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_bad_frame_names_file_demo_and_step(tmp_path: Path, workers: int) -> None:
+    path = tmp_path / "demos.hdf5"
+    with DemoWriter(path) as writer:
+        for demo in range(3):
+            steps = [synthetic_observation(seed=demo, num_objects=3, size=48) for _ in range(4)]
+            if demo == 2:  # nothing visible at step 3: no node in any view
+                for frame in steps[3].cameras.values():
+                    frame.segmentation[:] = 0
+            writer.append_demo(steps, np.zeros((4, 4), np.float32))
+    where = rf"{path} demo_2 step 3: .*no instance is visible in any of the cameras"
+    with pytest.raises(ValueError, match=where):
+        make(path, build_workers=workers)
+    assert not list(path.with_suffix(".cache").glob("*.pt"))
+
+
+def test_bad_build_workers(demo_file: Path) -> None:
+    for bad in (-1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="build_workers"):
+            make(demo_file, build_workers=bad)  # type: ignore[arg-type]
 
 
 def test_split_demos_is_disjoint_seeded_and_nonempty() -> None:
