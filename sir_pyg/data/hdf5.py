@@ -69,6 +69,8 @@ ATTR_NUM_SAMPLES = "num_samples"
 
 _DEMO_RE = re.compile(rf"^{re.escape(c.HDF5_DEMO_PREFIX)}(\d+)$")
 _FIELDS = ("rgb", "depth", "segmentation", "intrinsics", "extrinsics")
+#: Steps :meth:`DemoReader.iter_observations` reads per call (one read per dataset).
+_READ_STEPS = 32
 _DTYPES: dict[str, np.dtype[Any]] = {
     "rgb": np.dtype(np.uint8),
     "depth": np.dtype(np.float32),
@@ -785,8 +787,14 @@ class DemoReader:
         T = self.num_steps(demo)
 
         def generate() -> Iterator[Observation]:
-            for t in range(0, T, stride):
-                yield self._read_step(demo, t, cams, meta, validate)
+            steps = range(0, T, stride)
+            for first in range(0, len(steps), _READ_STEPS):
+                group = list(steps[first : first + _READ_STEPS])
+                # validated one by one as yielded: the steps before a bad one come out first
+                for t, obs in zip(group, self._read_steps(demo, group, cams, meta, False)):
+                    if validate:
+                        validate_observation(obs, where=f"{self.path} {demo} step {t}")
+                    yield obs
 
         return generate()
 

@@ -247,6 +247,11 @@ def test_read_many_steps_names_the_bad_step(demo_file: Path) -> None:
         with pytest.raises(ObservationError, match=where):
             r.observations("demo_1", [0, 1, 2, 3])
         assert len(r.observations("demo_1", [0, 1, 2, 3], validate=False)) == 4
+        steps = r.iter_observations("demo_1")  # read in groups, still checked step by step:
+        for t in (0, 1):  # the good steps before the bad one come out first
+            assert_obs_equal(r.observation("demo_1", t), next(steps))
+        with pytest.raises(ObservationError, match=where):
+            next(steps)
 
 
 # --- resumability and crash safety --------------------------------------------------------
