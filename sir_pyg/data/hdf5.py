@@ -733,9 +733,9 @@ class DemoReader:
         validate: bool = True,
     ) -> list[Observation]:
         """Read several steps of ``demo`` at once: :meth:`observation` of each, with one
-        read per stored dataset for all of them (steps in increasing, evenly spaced order
-        read one strided slice; others one row each). The cache build reads 32 steps per
-        call this way: ~30× fewer HDF5 calls than step by step, which cost more than the
+        read per stored dataset for consecutive steps, and one per dataset and step (but
+        no per-step lookups) for others. The cache build reads 32 steps per call this
+        way: ~30× fewer HDF5 calls than step by step, which had cost more than the
         label+box scene graphs themselves.
 
         Args:
@@ -863,15 +863,19 @@ class DemoReader:
         meta: EpisodeMeta,
         validate: bool,
     ) -> list[Observation]:
-        """Steps ``ts`` (in range), each dataset read once: a strided slice when ``ts`` is
-        increasing and evenly spaced (the usual case), else row by row."""
+        """Steps ``ts`` (in range): each dataset read once when they are consecutive (the
+        usual case), else row by row."""
         if not ts:
             return []
         obs = self._obs_group(demo)
         gap = ts[1] - ts[0] if len(ts) > 1 else 1
+        # One contiguous slice for consecutive steps. h5py reads a strided slice of
+        # chunked data about as slowly as the whole span (measured: every 10th step of
+        # the main job's demos, 5.9 s strided vs 3.3 s row by row), so other steps are
+        # read row by row.
         rows = (
-            slice(ts[0], ts[-1] + 1, gap)
-            if gap > 0 and all(b - a == gap for a, b in itertools.pairwise(ts))
+            slice(ts[0], ts[-1] + 1)
+            if gap == 1 and all(b - a == 1 for a, b in itertools.pairwise(ts))
             else None
         )
 

@@ -221,7 +221,7 @@ def test_read_many_steps_equals_step_by_step(demo_file: Path) -> None:
     with DemoReader(demo_file) as r:
         for demo, steps in (
             ("demo_1", [0, 1, 2, 3]),  # one slice
-            ("demo_1", [1, 3]),  # one strided slice
+            ("demo_1", [1, 3]),  # every other step: row by row
             ("demo_1", [3, 0, -1, 0]),  # any order, repeats, from the end: row by row
             ("demo_0", [2]),
             ("demo_2", [0, 1]),  # with proprio
