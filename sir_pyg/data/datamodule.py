@@ -17,7 +17,7 @@ from torch_geometric.loader import DataLoader
 from sir_pyg import constants as c
 from sir_pyg.data.hdf5 import DemoReader
 from sir_pyg.data.scene_graph_config import SceneGraphConfig
-from sir_pyg.data.window_dataset import DemoWindowDataset
+from sir_pyg.data.window_dataset import DemoWindowDataset, check_build_workers
 from sir_pyg.text import make_text_encoder
 
 #: The embedded suite's OSC_POSE action size and proprioception size (eef position 3,
@@ -153,12 +153,7 @@ class DemoDataModule(L.LightningDataModule):
         super().__init__()
         if batch_size < 1:
             raise ValueError(f"data.batch_size must be >= 1, got {batch_size}")
-        if (
-            isinstance(build_workers, bool)
-            or not isinstance(build_workers, int)
-            or build_workers < 0
-        ):
-            raise ValueError(f"data.build_workers must be an int >= 0, got {build_workers!r}")
+        check_build_workers(build_workers, "data.build_workers")
         self.data_path = Path(data_path)
         self.scene_graph = scene_graph or SceneGraphConfig()
         self.text_encoder = text_encoder

@@ -868,16 +868,12 @@ class DemoReader:
         if not ts:
             return []
         obs = self._obs_group(demo)
-        gap = ts[1] - ts[0] if len(ts) > 1 else 1
         # One contiguous slice for consecutive steps. h5py reads a strided slice of
         # chunked data about as slowly as the whole span (measured: every 10th step of
-        # the main job's demos, 5.9 s strided vs 3.3 s row by row), so other steps are
+        # the main job's demos, 5.9 s strided vs 3.3 s step by step), so other steps are
         # read row by row.
-        rows = (
-            slice(ts[0], ts[-1] + 1)
-            if gap == 1 and all(b - a == 1 for a, b in itertools.pairwise(ts))
-            else None
-        )
+        consecutive = all(b - a == 1 for a, b in itertools.pairwise(ts))
+        rows = slice(ts[0], ts[-1] + 1) if consecutive else None
 
         def read(key: str) -> list[np.ndarray]:
             ds = obs[key]

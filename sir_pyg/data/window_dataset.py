@@ -87,6 +87,13 @@ def with_sample_fields(
     return result[FUSION_KEY] if fusion else result
 
 
+def check_build_workers(value: object, name: str) -> int:
+    """Raise naming ``name`` unless ``value`` is an ``int >= 0``; return it."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class _DemoJob:
     """How one demo's frames become training samples (sent to the build workers)."""
@@ -248,13 +255,7 @@ class DemoWindowDataset(Dataset):
     ) -> None:
         if chunk < 1 or stride < 1:
             raise ValueError(f"`chunk` and `stride` must be >= 1, got {chunk} and {stride}")
-        if (
-            isinstance(build_workers, bool)
-            or not isinstance(build_workers, int)
-            or build_workers < 0
-        ):
-            raise ValueError(f"`build_workers` must be an int >= 0, got {build_workers!r}")
-        self.build_workers = build_workers
+        self.build_workers = check_build_workers(build_workers, "`build_workers`")
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"demo file {str(self.path)!r} does not exist")

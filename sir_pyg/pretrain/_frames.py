@@ -38,10 +38,6 @@ class Frame:
     views: Views
 
 
-#: Steps read from the demo file per call (one read per stored dataset).
-_READ_STEPS = 32
-
-
 def check_every(every: object) -> int:
     """Raise unless ``every`` is a positive ``int``; return it."""
     if isinstance(every, bool) or not isinstance(every, int) or every < 1:
@@ -111,18 +107,17 @@ def iter_frames(
         with tqdm(total=total, desc=desc, unit="frame", disable=not progress) as bar:
             for i, demo in enumerate(demos):
                 steps = range(0, reader.num_steps(demo), every)
-                for first in range(0, len(steps), _READ_STEPS):
-                    group = list(steps[first : first + _READ_STEPS])
-                    for t, obs in zip(group, reader.observations(demo, group, cameras, False)):
-                        where = f"{reader.path} {demo} step {t}"
-                        validate_observation(obs, where, allow_invalid_depth=True)
-                        try:
-                            views = extract.forward(obs, where)
-                        except ObservationError:
-                            # The observation is valid (checked above): nothing is visible.
-                            views = {}
-                        yield Frame(i, demo, t, views)
-                        bar.update(1)
+                observations = reader.iter_observations(demo, every, cameras, validate=False)
+                for t, obs in zip(steps, observations):
+                    where = f"{reader.path} {demo} step {t}"
+                    validate_observation(obs, where, allow_invalid_depth=True)
+                    try:
+                        views = extract.forward(obs, where)
+                    except ObservationError:
+                        # The observation is valid (checked above): no instance is visible.
+                        views = {}
+                    yield Frame(i, demo, t, views)
+                    bar.update(1)
 
 
 class ObjectDatasetBase(Dataset):
