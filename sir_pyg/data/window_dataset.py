@@ -28,7 +28,7 @@ from sir_pyg.data.hdf5 import DemoReader
 from sir_pyg.data.observation import Observation
 from sir_pyg.data.scene_graph_config import SceneGraphConfig, source_fingerprint
 from sir_pyg.data.transforms import apply_many
-from sir_pyg.processes import die_with_parent
+from sir_pyg.processes import die_with_parent, no_full_gc
 from sir_pyg.text import TextEncoder, make_text_encoder
 from sir_pyg.text.base import EmbeddingCache
 
@@ -169,12 +169,13 @@ def _build_demo(demo: str, goal: np.ndarray) -> bytes:
     # tensor as a shared-memory file descriptor once torch.multiprocessing is imported (a
     # demo's thousands of tensors ran out of them: "received 0 items of ancdata"), and
     # plain pickles of tensors load at ~0.3 ms each (20× slower than arrays).
-    samples = job.run(reader, transform, demo, torch.from_numpy(goal))
-    plain = [
-        (t, {cam: {k: _to_array(v) for k, v in g.items()} for cam, g in views.items()})
-        for t, views in samples
-    ]
-    return pickle.dumps(plain, protocol=pickle.HIGHEST_PROTOCOL)
+    with no_full_gc():
+        samples = job.run(reader, transform, demo, torch.from_numpy(goal))
+        plain = [
+            (t, {cam: {k: _to_array(v) for k, v in g.items()} for cam, g in views.items()})
+            for t, views in samples
+        ]
+        return pickle.dumps(plain, protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def _to_array(value: Any) -> Any:
@@ -268,15 +269,16 @@ class DemoWindowDataset(Dataset):
         self.frames_per_batch = max(1, frames_per_batch)
         self.cache_dir = Path(cache_dir) if cache_dir else self.path.with_suffix(".cache")
         self.cache_file = self.cache_dir / f"{self.path.stem}-windows-{self._key()}.pt"
-        if self.cache_file.is_file():
-            payload = torch.load(self.cache_file, weights_only=True)
-        else:
-            payload = self._process(progress)
-            self.cache_dir.mkdir(parents=True, exist_ok=True)
-            tmp = self.cache_file.with_suffix(f".tmp{os.getpid()}")
-            torch.save(payload, tmp)
-            os.replace(tmp, self.cache_file)
-        self._load(payload)
+        with no_full_gc():  # tens of thousands of small objects made and dropped
+            if self.cache_file.is_file():
+                payload = torch.load(self.cache_file, weights_only=True)
+            else:
+                payload = self._process(progress)
+                self.cache_dir.mkdir(parents=True, exist_ok=True)
+                tmp = self.cache_file.with_suffix(f".tmp{os.getpid()}")
+                torch.save(payload, tmp)
+                os.replace(tmp, self.cache_file)
+            self._load(payload)
 
     # ------------------------------------------------------------------------------------
     def _key(self) -> str:

@@ -270,6 +270,36 @@ def test_any_integer_segmentation_dtype(dtype):
     assert v.box.tolist() == [[1, 1, 5, 4], [7, 5, 9, 7]]
 
 
+@pytest.mark.parametrize("offset", [300, 70_000, 2**25])  # uint16, float32, float64 work
+def test_large_instance_ids_give_the_same_nodes(offset):
+    """Ids past uint8 take the wider work buffers; masks and boxes match the small ids'."""
+    seg = seg_main()
+    big = np.where(seg > 0, seg + offset, 0)
+    frames = {"a": frame(seg), "b": frame(seg_main()[::-1].copy())}
+    want = ExtractInstances().forward_many([observation(frames)])[0]
+    obs = Observation(
+        cameras={
+            "a": replace(frames["a"], segmentation=big),
+            "b": replace(
+                frames["b"],
+                segmentation=np.where(
+                    frames["b"].segmentation > 0, frames["b"].segmentation + offset, 0
+                ),
+            ),
+        },
+        id_to_name={i + offset: name for i, name in ID_TO_NAME.items()},
+        instruction="put the cube in the bowl",
+        task="stack",
+        relevant=frozenset({"cube"}),
+    )
+    got = ExtractInstances().forward_many([obs])[0]
+    for cam in ("a", "b"):
+        assert got[cam].instance.tolist() == [i + offset for i in want[cam].instance.tolist()]
+        assert torch.equal(got[cam].mask, want[cam].mask)
+        assert torch.equal(got[cam].box, want[cam].box)
+        assert got[cam].names == want[cam].names
+
+
 def test_min_pixels_drops_small_masks():
     obs = main_obs()
     assert extract(obs, min_pixels=4)["a"].names == ["cube", "bowl"]  # bowl has 4 pixels

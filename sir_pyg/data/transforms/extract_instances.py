@@ -206,15 +206,21 @@ class ExtractInstances(BaseTransform):
             counts = self._counts(opened, size)
             counts[:, 0] = 0
             view_of, ids = np.nonzero(counts >= self.min_pixels)
-            masks = opened[view_of] == ids.astype(dtype)[:, None, None]
+            per_view = np.bincount(view_of, minlength=v)
+            ends = np.cumsum(per_view)
+            starts = ends - per_view
+            # Per image, its masks compared straight into the stack: ~4× cheaper than one
+            # comparison of a gathered `opened[view_of]` copy.
+            masks = np.empty((ids.size, h, w), bool)
+            typed = ids.astype(dtype)[:, None, None]
+            for j in np.flatnonzero(per_view).tolist():
+                lo, hi = starts[j], ends[j]
+                np.equal(opened[j], typed[lo:hi], out=masks[lo:hi])
             # One C call per mask is cheaper here than reductions over the [N, H, W] stack.
             boxes = np.array(
                 [cv2.boundingRect(m) for m in masks.view(np.uint8)], dtype=np.int64
             ).reshape(-1, 4)
             boxes[:, 2:] += boxes[:, :2]  # (x, y, w, h) -> (x0, y0, x1, y1), max exclusive
-            per_view = np.bincount(view_of, minlength=v)
-            ends = np.cumsum(per_view)
-            starts = ends - per_view
             ids = ids.astype(np.int64)
             for j, i in enumerate(members):
                 lo, hi = starts[j], ends[j]
