@@ -63,10 +63,9 @@ def test_cycles_are_still_collected_once_it_has_left():
 
 def test_nested_and_restored_on_error():
     before = gc.get_threshold()
-    with pytest.raises(RuntimeError, match="boom"):
+    with pytest.raises(RuntimeError, match="boom"), no_full_gc():
         with no_full_gc():
-            with no_full_gc():
-                pass
-            assert gc.get_threshold()[2] > before[2]
-            raise RuntimeError("boom")
+            pass
+        assert gc.get_threshold()[2] > before[2]
+        raise RuntimeError("boom")
     assert gc.get_threshold() == before
