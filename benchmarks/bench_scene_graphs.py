@@ -10,7 +10,9 @@ process), and the same in ``--processes`` spawned processes at once, each with
 ``build_workers=--processes``); the best of them as a fraction of the target. The crop
 rows use the default ResNet8 (stem max-pool: stages at 16/8/4 pixels); the ``no stem
 pool`` row is the same transform with ``ResNet8(stem_pool=False)`` (32/16/8 pixels, the
-encoder before the pool), in the same run.
+encoder before the pool), in the same run. Every timed loop runs under
+:func:`sir_pyg.processes.no_full_gc`, as the cache build and the rollouts' control loop do
+(a full garbage collection costs ~0.25 s here).
 
     python benchmarks/bench_scene_graphs.py [--seconds 5] [--processes 2]
         [--out results/scene_graphs.json]
@@ -37,6 +39,7 @@ from sir_pyg.data.synthetic import synthetic_observation
 from sir_pyg.data.transforms import apply_many, scene_graph_transform
 from sir_pyg.data.vocabulary import LabelVocabulary
 from sir_pyg.encoders.inference import resolve_precision
+from sir_pyg.processes import no_full_gc
 
 RESULTS = Path(__file__).resolve().parent / "results" / "scene_graphs.json"
 # name: (modalities, views, crop encoder, target frames/s)
@@ -76,7 +79,7 @@ def _process_worker(
     batch = [
         synthetic_observation(seed=i % frames, num_objects=5, size=128) for i in range(batch_size)
     ]
-    with torch.inference_mode():
+    with torch.inference_mode(), no_full_gc():
         apply_many(transform, batch)  # warm-up
         barrier.wait()
         count, start = 0, time.perf_counter()
@@ -143,7 +146,7 @@ def main() -> None:
         transform = make_transform(*spec)
         transform(frames[0])  # warm-up
         count, start = 0, time.perf_counter()
-        with torch.inference_mode():
+        with torch.inference_mode(), no_full_gc():
             while time.perf_counter() - start < args.seconds:
                 transform(frames[count % len(frames)])
                 count += 1
@@ -151,7 +154,7 @@ def main() -> None:
         batch = [frames[i % len(frames)] for i in range(args.batch)]
         apply_many(transform, batch)  # warm-up
         batched, start = 0, time.perf_counter()
-        with torch.inference_mode():
+        with torch.inference_mode(), no_full_gc():
             while time.perf_counter() - start < args.seconds:
                 apply_many(transform, batch)
                 batched += len(batch)

@@ -75,6 +75,7 @@ from sir_pyg.envs.collect import COLLECTION_SEED_OFFSET
 from sir_pyg.envs.make_env import DEFAULT_CAMERAS, ensure_gl_backend
 from sir_pyg.envs.scene import DISTRACTOR_OBJECTS
 from sir_pyg.envs.tasks import FAMILIES, TASKS, get_task, resolve_tasks
+from sir_pyg.processes import no_full_gc
 
 if TYPE_CHECKING:
     from sir_pyg.data.observation import Observation
@@ -359,29 +360,33 @@ def run_episode(agent: RolloutAgent, pool: EnvPool, job: EpisodeJob, cfg: _Confi
     env = pool.get(job.env_key)  # not the episode's fault when this fails: propagate
     t0 += time.perf_counter() - t_env  # wall time excludes making the environment
     steps, success, done, failure = 0, False, False, None
+    # No full garbage collection (~0.25 s) in the middle of the control loop: it makes
+    # and drops many small objects (graphs, records), freed by reference counting; a
+    # full collection runs as usual between episodes.
     try:
-        obs = env.reset(seed=job.seed, observe=True)
-        while not (done or success) and steps < job.horizon:
-            assert obs is not None
-            chunk, views = agent.plan(obs)
-            plan: dict[str, Any] = {
-                REC_PLAN_STEP: steps,
-                REC_PLAN_VIEWS: {str(v): sub.to_json() for v, sub in views.items()},
-            }
-            if cfg.save_frames and cfg.out_dir is not None:
-                plan[REC_PLAN_FRAME] = _save_frame(cfg, record[REC_EPISODE_ID], steps, obs)
-            record[REC_PLANS].append(plan)
-            actions = _as_chunk(chunk, env.action_dim)
-            if not np.isfinite(actions).all():
-                failure = FAILURE_NAN_ACTION
-                break
-            for action in actions:
-                success, done = _checked_step(env, action)
-                steps += 1
-                if success or done or steps >= job.horizon:
+        with no_full_gc():
+            obs = env.reset(seed=job.seed, observe=True)
+            while not (done or success) and steps < job.horizon:
+                assert obs is not None
+                chunk, views = agent.plan(obs)
+                plan: dict[str, Any] = {
+                    REC_PLAN_STEP: steps,
+                    REC_PLAN_VIEWS: {str(v): sub.to_json() for v, sub in views.items()},
+                }
+                if cfg.save_frames and cfg.out_dir is not None:
+                    plan[REC_PLAN_FRAME] = _save_frame(cfg, record[REC_EPISODE_ID], steps, obs)
+                record[REC_PLANS].append(plan)
+                actions = _as_chunk(chunk, env.action_dim)
+                if not np.isfinite(actions).all():
+                    failure = FAILURE_NAN_ACTION
                     break
-            if not (done or success) and steps < job.horizon:
-                obs = env.observation()  # the one render per plan
+                for action in actions:
+                    success, done = _checked_step(env, action)
+                    steps += 1
+                    if success or done or steps >= job.horizon:
+                        break
+                if not (done or success) and steps < job.horizon:
+                    obs = env.observation()  # the one render per plan
     except MujocoInstabilityError as err:
         failure = f"{FAILURE_MUJOCO}: {err}"
         pool.discard(job.env_key)

@@ -274,6 +274,24 @@ def test_agent_exceptions_are_recorded() -> None:
     assert wrong.records[0]["steps"] == 0 and len(wrong.records[0][REC_PLANS]) == 1
 
 
+def test_no_full_garbage_collection_while_planning() -> None:
+    """The control loop runs under processes.no_full_gc; thresholds come back afterwards."""
+    import gc
+
+    seen: list[int] = []
+
+    class GcAgent(ZeroAgent):
+        def plan(self, obs: Any) -> Any:
+            seen.append(gc.get_threshold()[2])
+            return super().plan(obs)
+
+    before = gc.get_threshold()
+    (rec,) = run(GcAgent, [TASK], 1, **KW)
+    assert rec["failure"] is None and len(seen) == len(rec[REC_PLANS]) > 1
+    assert min(seen) > 10**6 > before[2]
+    assert gc.get_threshold() == before
+
+
 def test_mujoco_instability_is_recorded(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
     real_step = TabletopTask.step
