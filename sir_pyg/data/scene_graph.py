@@ -26,6 +26,8 @@ it). A Split-View sample is a ``dict`` of such graphs keyed by camera; a Fusion 
 from __future__ import annotations
 
 import functools
+from collections.abc import Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -61,6 +63,26 @@ def fully_connected_edge_index(num_nodes: int) -> Tensor:
     """``[2, N (N - 1)]`` edges of the complete digraph without self loops, row-major (a
     fresh copy of a cached tensor)."""
     return _complete_edges(num_nodes).clone()
+
+
+def set_fields(data: Data, fields: Mapping[str, Any]) -> Data:
+    """``data[key] = value`` for every item of ``fields``, in order; returns ``data``.
+
+    The result is what PyG's item assignment gives, at a quarter of its cost (12 µs
+    against 53 µs for a seven-field graph here; the builders make two graphs per frame):
+    item assignment first clears ``key`` from the storage's node/edge-attribute cache,
+    and looking the cache up raises and catches an ``AttributeError`` on each call when
+    there is none, as in a graph just made. So without a cache the values go straight
+    into the storage's mapping; with one, or with a ``None`` value (which deletes the
+    key), item by item as PyG does.
+    """
+    store = data._store
+    if "_cached_attr" in store.__dict__ or any(v is None for v in fields.values()):
+        for key, value in fields.items():
+            data[key] = value
+    else:
+        store._mapping.update(fields)
+    return data
 
 
 def validate_scene_graph(data: Data, where: str = "") -> Data:

@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 from sir_pyg import constants as c
 from sir_pyg.data.hdf5 import DemoReader
 from sir_pyg.data.observation import Observation
+from sir_pyg.data.scene_graph import set_fields
 from sir_pyg.data.scene_graph_config import SceneGraphConfig, source_fingerprint
 from sir_pyg.data.transforms import apply_many
 from sir_pyg.processes import die_with_parent, no_full_gc
@@ -72,15 +73,20 @@ def with_sample_fields(
     result: dict[str, Data] = {}
     for cam, g in views.items():
         g = copy.copy(g)
-        g[c.GOAL] = goal.view(1, -1).float()
+        fields = {c.GOAL: goal.view(1, -1).float()}
         if proprio is not None:
-            g[c.PROPRIO] = torch.as_tensor(np.asarray(proprio), dtype=torch.float32).view(1, -1)
+            fields[c.PROPRIO] = torch.as_tensor(np.asarray(proprio), dtype=torch.float32).view(
+                1, -1
+            )
         if action is not None:
-            g[c.ACTION] = torch.from_numpy(np.asarray(action, dtype=np.float32)).unsqueeze(0)
+            fields[c.ACTION] = torch.from_numpy(np.asarray(action, dtype=np.float32)).unsqueeze(0)
         if action_mask is not None:
-            g[c.ACTION_MASK] = torch.from_numpy(np.asarray(action_mask, dtype=bool)).unsqueeze(0)
+            fields[c.ACTION_MASK] = torch.from_numpy(np.asarray(action_mask, dtype=bool)).unsqueeze(
+                0
+            )
         if step is not None:
-            g[c.STEP] = torch.tensor([step])
+            fields[c.STEP] = torch.tensor([step])
+        set_fields(g, fields)
         if "present" in g:
             del g.present
         result[cam] = g

@@ -14,6 +14,7 @@ from sir_pyg.data.scene_graph import (
     MODALITY_ORDER,
     SceneGraphError,
     fully_connected_edge_index,
+    set_fields,
     validate_scene_graph,
 )
 
@@ -261,3 +262,57 @@ def test_bad_pos():
 )
 def test_graph_level_fields_need_leading_one(key, value):
     expect(graph(**{key: value}), f"graph-level `{key}` must have a leading dimension 1")
+
+
+# --- set_fields ------------------------------------------------------------------------------
+
+
+def _fields(n: int = N) -> dict:
+    ref = graph(n)
+    return {key: ref[key] for key in ref.keys()}  # noqa: SIM118 (a Data iterates its items)
+
+
+def _same(a: Data, b: Data) -> None:
+    assert list(a.keys()) == list(b.keys())
+    for key in a.keys():  # noqa: SIM118
+        if isinstance(a[key], torch.Tensor):
+            assert torch.equal(a[key], b[key]), key
+        else:
+            assert a[key] == b[key], key
+    assert a.num_nodes == b.num_nodes and a.num_edges == b.num_edges
+    for key in a.keys():  # noqa: SIM118
+        assert a.is_node_attr(key) == b.is_node_attr(key)
+        assert a.is_edge_attr(key) == b.is_edge_attr(key)
+
+
+def test_set_fields_equals_item_assignment_and_batches_the_same():
+    fields = _fields()
+    public = Data()
+    for key, value in fields.items():
+        public[key] = value
+    fast = set_fields(Data(), fields)
+    _same(fast, public)
+    assert all(fast[key] is value for key, value in fields.items())  # not copied
+    a = Batch.from_data_list([public, graph(2)])
+    b = Batch.from_data_list([fast, graph(2)])
+    for key in a.keys():  # noqa: SIM118
+        if isinstance(a[key], torch.Tensor):
+            assert torch.equal(a[key], b[key]), key
+        else:
+            assert a[key] == b[key], key
+
+
+def test_set_fields_on_a_graph_with_an_attribute_cache_and_with_none():
+    """A graph whose storage has classified its attributes (is_node_attr caches it), and a
+    None value (deletes the key), go item by item as PyG does; the cache stays right."""
+    fields = _fields()
+    public, fast = graph(), graph()
+    for g in (public, fast):
+        assert g.is_node_attr(c.X) and not g.is_node_attr(c.GOAL)  # fills the cache
+    wider = {c.GOAL: torch.zeros(N, 8), c.POS: None}  # GOAL becomes a node attribute
+    for key, value in wider.items():
+        public[key] = value
+    set_fields(fast, wider)
+    _same(fast, public)
+    assert c.POS not in fast and fast.is_node_attr(c.GOAL)
+    assert set_fields(Data(), {}).keys() == [] and len(fields) > 5

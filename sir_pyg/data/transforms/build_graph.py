@@ -17,6 +17,7 @@ from sir_pyg.data.scene_graph import (
     BOX_FEATURES,
     MODALITY_ORDER,
     fully_connected_edge_index,
+    set_fields,
     validate_scene_graph,
 )
 from sir_pyg.data.transforms.extract_instances import Views
@@ -147,17 +148,18 @@ class BuildSplitViewGraphs(BaseTransform):
             graphs: dict[str, Data] = {}
             for cam, (view, n, attr, k_view) in zip(sample, itertools.islice(it, len(sample))):
                 x = torch.cat([view[f] for f in fields], dim=1).float()
-                # Item assignment: half the cost of Data's keyword/attribute path per field.
-                g = Data()
-                g[c.X] = x
-                g[c.EDGE_INDEX] = fully_connected_edge_index(n)
-                g[c.EDGE_ATTR] = attr
-                g[c.LABEL] = view[c.LABEL] if c.LABEL in view else torch.full((n,), -1)
-                g[c.NAMES] = list(view[c.NAMES])
-                g[c.RELEVANT] = view.relevant
-                g[c.K] = k_view
+                items = {
+                    c.X: x,
+                    c.EDGE_INDEX: fully_connected_edge_index(n),
+                    c.EDGE_ATTR: attr,
+                    c.LABEL: view[c.LABEL] if c.LABEL in view else torch.full((n,), -1),
+                    c.NAMES: list(view[c.NAMES]),
+                    c.RELEVANT: view.relevant,
+                    c.K: k_view,
+                }
                 if c.POS in view:
-                    g[c.POS] = view[c.POS]
+                    items[c.POS] = view[c.POS]
+                g = set_fields(Data(), items)
                 graphs[cam] = (
                     validate_scene_graph(g, where=f"camera {cam!r}") if self.validate else g
                 )
@@ -312,17 +314,21 @@ class BuildFusionGraph(BaseTransform):
         start = 0
         for f, (x_f, attr_f, label_f, relevant_f, present_f, pos_f) in enumerate(per_frame):
             count = size_list[f]
-            g = Data()  # item assignment, in the field order of a single-frame build
-            g[c.X] = x_f
-            g[c.EDGE_INDEX] = local[f]
+            # In the field order of a single-frame build.
+            items: dict[str, object] = {c.X: x_f, c.EDGE_INDEX: local[f]}
             if pos_f is not None:
-                g[c.POS] = pos_f
-            g[c.EDGE_ATTR] = attr_f
-            g[c.LABEL] = label_f
-            g[c.NAMES] = [str(name) for name in names[start : start + count]]
-            g[c.RELEVANT] = relevant_f
-            g[c.K] = k[f : f + 1].clone() if frames > 1 else k
-            g.present = present_f
+                items[c.POS] = pos_f
+            items.update(
+                {
+                    c.EDGE_ATTR: attr_f,
+                    c.LABEL: label_f,
+                    c.NAMES: [str(name) for name in names[start : start + count]],
+                    c.RELEVANT: relevant_f,
+                    c.K: k[f : f + 1].clone() if frames > 1 else k,
+                    "present": present_f,
+                }
+            )
+            g = set_fields(Data(), items)
             start += count
             out.append(validate_scene_graph(g, where="fusion graph") if self.validate else g)
         return out
