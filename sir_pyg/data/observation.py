@@ -163,9 +163,9 @@ def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid
             where,
             f"`segmentation` must be {list(hw)} like `rgb`, got {getattr(seg, 'shape', None)}",
         )
-    if not np.issubdtype(seg.dtype, np.integer):
+    if seg.dtype.kind not in "iu":  # signed or unsigned integers
         _fail(where, f"`segmentation` must hold integer ids, got {seg.dtype}")
-    if int(seg.min(initial=0)) < 0:
+    if seg.dtype.kind == "i" and int(seg.min(initial=0)) < 0:
         _fail(where, f"`segmentation` has negative ids, min {int(seg.min())}")
     top = int(seg.max(initial=0))
     # `known` is sorted, unique and > 0: it holds every id 1..top iff known[top - 1] == top
@@ -178,13 +178,28 @@ def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid
         if unknown.any():
             bad = np.unique(seg[unknown])[:10].tolist()
             _fail(where, f"`segmentation` ids {bad} are missing from `id_to_name`")
-    k = np.asarray(f.intrinsics)
+    k, t = np.asarray(f.intrinsics), np.asarray(f.extrinsics)
+    key = (k.dtype.str, k.shape, k.tobytes(), t.dtype.str, t.shape, t.tobytes())
+    if key not in _GOOD_CAMERAS:  # fixed cameras: the same two matrices every frame
+        _validate_camera(where, k, t)
+        if len(_GOOD_CAMERAS) >= _GOOD_CAMERAS_MAX:
+            _GOOD_CAMERAS.clear()
+        _GOOD_CAMERAS.add(key)
+
+
+#: Camera matrices (dtype, shape, bytes of K and of the extrinsics) that passed
+#: :func:`_validate_camera`: the check is a pure function of them, and a demo's or a
+#: rollout's fixed cameras repeat them every frame (a third of a frame's validation).
+_GOOD_CAMERAS: set[tuple[object, ...]] = set()
+_GOOD_CAMERAS_MAX = 4096
+
+
+def _validate_camera(where: str, k: np.ndarray, t: np.ndarray) -> None:
     if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
         _fail(
             where,
             f"`intrinsics` must be a finite 3×3 K with positive focal lengths, got {k.tolist()}",
         )
-    t = np.asarray(f.extrinsics)
     if t.shape != (4, 4) or not np.isfinite(t).all():
         _fail(
             where, f"`extrinsics` must be a finite 4×4 camera-to-world matrix, got shape {t.shape}"

@@ -214,6 +214,36 @@ def test_non_rigid_message(obs):
     expect(with_frame(obs, "left", extrinsics=t), "left", "must be a rigid transform")
 
 
+def test_camera_matrices_are_checked_once_per_distinct_pair(obs, monkeypatch):
+    """Fixed cameras repeat their matrices: each distinct (K, extrinsics) is checked once;
+    a bad pair is never remembered, and a changed value or dtype is checked again."""
+    from sir_pyg.data import observation as module
+
+    monkeypatch.setattr(module, "_GOOD_CAMERAS", set())
+    calls: list[str] = []
+    real = module._validate_camera
+
+    def counting(where, k, t):
+        calls.append(where)
+        real(where, k, t)
+
+    monkeypatch.setattr(module, "_validate_camera", counting)
+    for _ in range(3):
+        validate_observation(obs)
+    assert len(calls) == 2  # left and right, once each
+    bad = _bad_extrinsics(obs)[0]
+    for _ in range(2):  # a failing pair fails every time
+        expect(with_frame(obs, "left", extrinsics=bad), "left", "`extrinsics`")
+    assert len(calls) == 4
+    k = obs.cameras["left"].intrinsics
+    validate_observation(with_frame(obs, "left", intrinsics=k.astype(np.float32)))
+    assert len(calls) == 5  # another dtype: checked again
+    moved = obs.cameras["left"].extrinsics.copy()
+    moved[0, 3] += 0.5
+    validate_observation(with_frame(obs, "left", extrinsics=moved))
+    assert len(calls) == 6
+
+
 # --- observation-level fields ---------------------------------------------------------------
 
 
