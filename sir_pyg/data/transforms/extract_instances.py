@@ -113,7 +113,11 @@ class ExtractInstances(BaseTransform):
                 )
             jobs += [(obs, cam) for cam in cameras]
             per_sample.append(len(cameras))
-        found = self._instances_many([np.asarray(o.cameras[cam].segmentation) for o, cam in jobs])
+        found = self._instances_many(
+            [np.asarray(o.cameras[cam].segmentation) for o, cam in jobs],
+            # validated: every id of a segmentation is a key of its `id_to_name`
+            [max(o.id_to_name, default=0) for o, _ in jobs],
+        )
         out: list[Views] = []
         it = iter(zip(jobs, found))
         for count in per_sample:
@@ -130,8 +134,9 @@ class ExtractInstances(BaseTransform):
                     ),
                     rgb=torch.from_numpy(np.ascontiguousarray(frame.rgb)),
                     depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
-                    intrinsics=torch.as_tensor(frame.intrinsics, dtype=torch.float64),
-                    extrinsics=torch.as_tensor(frame.extrinsics, dtype=torch.float64),
+                    # Shared with the observation, as torch.as_tensor would (2× cheaper).
+                    intrinsics=torch.from_numpy(np.asarray(frame.intrinsics, dtype=np.float64)),
+                    extrinsics=torch.from_numpy(np.asarray(frame.extrinsics, dtype=np.float64)),
                     instruction=obs.instruction,
                     task=obs.task,
                 )
@@ -166,28 +171,37 @@ class ExtractInstances(BaseTransform):
         a = self.opening // 2
         anchor, reflected = (a, a), (self.opening - 1 - a,) * 2
         integer = np.issubdtype(work.dtype, np.integer)
-        ceiling = work.copy()
-        ceiling[:, height:] = np.iinfo(work.dtype).max if integer else np.finfo(work.dtype).max
-        low = cv2.erode(ceiling.reshape(-1, w), self._kernel, anchor=anchor)
         flat = work.reshape(-1, w)
+        # The separator rows hold the dtype's max for the erosion only.
+        work[:, height:] = np.iinfo(work.dtype).max if integer else np.finfo(work.dtype).max
+        low = cv2.erode(flat, self._kernel, anchor=anchor)
+        work[:, height:] = 0
         high = cv2.dilate(flat, self._kernel, anchor=anchor)
-        core = ((low == high) & (flat != 0)).view(np.uint8)
-        keep = cv2.dilate(core, self._kernel, anchor=reflected).view(bool)
-        flat *= keep  # zero the removed pixels
+        if work.dtype == np.uint8:  # OpenCV's comparisons and masks: 0 / 255
+            # low <= label <= high, so low == high != 0 is "window inside one instance".
+            nonzero = cv2.threshold(low, 0, 255, cv2.THRESH_BINARY)[1]
+            core = cv2.bitwise_and(cv2.compare(low, high, cv2.CMP_EQ), nonzero)
+            keep = cv2.dilate(core, self._kernel, anchor=reflected)
+            np.bitwise_and(flat, keep, out=flat)  # zero the removed pixels
+        else:
+            core = ((low == high) & (flat != 0)).view(np.uint8)
+            flat *= cv2.dilate(core, self._kernel, anchor=reflected).view(bool)
         return work[:, :height]
 
     def _instances_many(
-        self, segs: list[np.ndarray]
+        self, segs: list[np.ndarray], bounds: list[int] | None = None
     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per label image: cleaned masks ``[N, H, W]`` bool, ids ``[N]`` int64 (ascending)
         and tight boxes ``[N, 4]`` int64 (x0, y0, x1, y1; max exclusive); images of one
-        size are processed together."""
+        size are processed together. ``bounds``: an upper bound of each image's ids (its
+        largest known id), which spares a scan of the images when it is below 256."""
         out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [None] * len(segs)  # type: ignore[list-item]
         by_shape: dict[tuple[int, ...], list[int]] = {}
         for i, seg in enumerate(segs):
             by_shape.setdefault(seg.shape, []).append(i)
         for members in by_shape.values():
-            top = max(int(segs[i].max(initial=0)) for i in members)
+            bound = max(bounds[i] for i in members) if bounds is not None else 2**8
+            top = bound if bound < 2**8 else max(int(segs[i].max(initial=0)) for i in members)
             # OpenCV's morphology takes uint8, uint16 or floats; float32 holds ids exactly
             # up to 2**24, float64 up to 2**53 (validated ids are >= 0).
             dtype: type[np.generic]
