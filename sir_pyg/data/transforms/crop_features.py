@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sir_pyg.data.transforms.box_features import mask_boxes
@@ -29,9 +28,9 @@ def extract_crops(
 
     The resampling is RoIAlign's (``torchvision.ops.roi_align`` with ``aligned=True`` and
     ``sampling_ratio=2``: each output pixel averages 2 × 2 bilinear samples of its bin) on
-    the zero-extended masked image, computed with one
-    :func:`~torch.nn.functional.grid_sample` over all masks; the tests check it against
-    ``roi_align`` itself.
+    the zero-extended masked image, computed for all masks at once as two separable
+    matrix products over a window around each box (bilinear weights of rows and of
+    columns); the tests check it against ``roi_align`` itself.
 
     Args:
         rgb: ``[H, W, 3]`` uint8 image, top row first.
@@ -95,31 +94,69 @@ def extract_crops_many(
     limit = torch.tensor([w, h], device=box.device)
     lo = (box[:, :2] - dilation).clamp_min(0).float()
     hi = torch.minimum(box[:, 2:] + dilation, limit).float()
-    images = torch.stack(rgbs).permute(0, 3, 1, 2).float().div_(255.0)  # [V, 3, H, W]
-    if len(rgbs) == 1:
-        masked = images * grown.unsqueeze(1)  # [N, 3, H, W]
-    else:
-        which = torch.repeat_interleave(torch.arange(len(rgbs)), torch.tensor(counts))
-        masked = images[which.to(images.device)] * grown.unsqueeze(1)
     centre = (lo + hi) / 2
     half = (hi - lo).amax(dim=1, keepdim=True) / 2  # [N, 1]
     # Sample s of bin j lies at start + (j + (s + 0.5) / 2) · side / size, in pixel
     # coordinates with pixel centres at integers (RoIAlign's aligned convention).
-    device = images.device
+    device = box.device
     bins = torch.arange(size, dtype=torch.float32, device=device)
     sub = torch.tensor([0.25, 0.75], device=device)
     frac = (sub[:, None] + bins[None]) / size  # [2, S]
     pos = (centre - half)[:, None, None] + frac[None, :, :, None] * (2 * half)[:, None, None]
-    # grid_sample's normalised coordinates (align_corners=False): -1 is the image's edge.
-    norm = (2 * pos) / limit.float() - 1  # pos - 0.5 → pixel centres; [N, 2(sub), S, 2(xy)]
-    gx = norm[..., 0].view(n, 1, 2, 1, size).expand(n, 2, 2, size, size)
-    gy = norm[..., 1].view(n, 2, 1, size, 1).expand(n, 2, 2, size, size)
-    grid = torch.stack([gx, gy], dim=-1).view(n, 4 * size, size, 2)  # 4 sub-sample planes
-    samples = F.grid_sample(
-        masked, grid, mode="bilinear", padding_mode="zeros", align_corners=False
-    )
-    crops = samples.view(n, 3, 4, size, size).sum(2).mul_(0.25)
+    # Bilinear sampling on a grid of rows × columns is separable: the 2 × 2 samples of a
+    # bin average to (row weights) ⊗ (column weights), so a crop is Ay · image · Axᵀ per
+    # channel, Ay and Ax [S, ·] holding each output row's (column's) four bilinear
+    # weights / 2. Each crop only reads a window of its image around the box's square
+    # (with the samples' bilinear neighbours); the windows are gathered, masked and
+    # multiplied in groups of one side (multiples of 16 pixels). Pixels past the image get
+    # weight 0: black, as zero padding makes them. Measured on 2 Zen 1 cores, 32 frames
+    # of two 128 × 128 views (510 crops) per call: 2.8 ms per frame, against 7.6 ms for
+    # masking one whole image per object and sampling it with grid_sample (4 · S² samples
+    # per crop); one frame per call, the same (≈ 6.5 ms both).
+    origin = torch.floor(centre - half - 0.5).long()  # [N, 2] (x, y) of the window
+    need = torch.floor(centre + half - 0.5).long() + 2 - origin  # pixels to cover
+    side = (need.amax(dim=1).clamp_min(1) + 15) // 16 * 16
+    widest = int(side.max())
+    # pixel indices of the samples in window coordinates: [N, 2 (sub-sample), S]
+    ay = _interpolation(pos[..., 1] - origin[:, 1:2, None] - 0.5, origin[:, 1], h, widest)
+    ax = _interpolation(pos[..., 0] - origin[:, 0:1, None] - 0.5, origin[:, 0], w, widest)
+    images = torch.stack(rgbs).permute(0, 3, 1, 2).float().div_(255.0)  # [V, 3, H, W]
+    which = torch.repeat_interleave(torch.arange(len(rgbs)), torch.tensor(counts)).to(device)
+    channel = torch.arange(3, device=device)[None, :, None, None]
+    crops = torch.empty(n, 3, size, size, device=device)
+    for b in torch.unique(side).tolist():
+        idx = (side == b).nonzero().view(-1)
+        steps = torch.arange(b, device=device)
+        r = (origin[idx, 1:2] + steps).clamp(0, h - 1)[:, :, None]  # [Nb, B, 1]
+        c = (origin[idx, 0:1] + steps).clamp(0, w - 1)[:, None, :]  # [Nb, 1, B]
+        keep = grown[idx[:, None, None], r, c].unsqueeze(1)  # [Nb, 1, B, B]
+        window = images[which[idx][:, None, None, None], channel, r[:, None], c[:, None]]
+        crops[idx] = (
+            ay[idx, :, :b].unsqueeze(1)
+            @ (window * keep)
+            @ ax[idx, :, :b].transpose(1, 2).unsqueeze(1)
+        )
     return list(crops.split(counts))
+
+
+def _interpolation(coord: Tensor, origin: Tensor, limit: int, width: int) -> Tensor:
+    """Matrices ``[N, S, width]`` averaging the linear interpolation weights of each output
+    position's two samples ``coord [N, 2, S]`` (pixel indices of a window starting at
+    pixel ``origin [N]`` of an image ``limit`` pixels wide; centres at integers, all in
+    ``[0, width - 1)``). Pixels outside the image get weight 0."""
+    n, _, s = coord.shape
+    low = coord.floor()
+    upper = coord - low  # weight of the pixel after `low`
+    index = torch.stack([low, low + 1], dim=-1).long()  # [N, 2, S, 2]
+    weight = torch.stack([1 - upper, upper], dim=-1) * 0.5
+    pixel = index + origin.view(-1, 1, 1, 1)
+    weight = weight * ((pixel >= 0) & (pixel < limit))
+    out = coord.new_zeros(n, s, width)
+    # rows of `out` = output positions; the 2 samples × 2 neighbours of each added up
+    out.scatter_add_(
+        2, index.permute(0, 2, 1, 3).reshape(n, s, 4), weight.permute(0, 2, 1, 3).reshape(n, s, 4)
+    )
+    return out
 
 
 def _resolve_encoder(encoder: nn.Module | str | Path, precision: str = "float32") -> nn.Module:
