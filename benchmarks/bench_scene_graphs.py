@@ -12,7 +12,10 @@ rows use the default ResNet8 (stem max-pool: stages at 16/8/4 pixels); the ``no 
 pool`` row is the same transform with ``ResNet8(stem_pool=False)`` (32/16/8 pixels, the
 encoder before the pool), in the same run. Every timed loop runs under
 :func:`sir_pyg.processes.no_full_gc`, as the cache build and the rollouts' control loop do
-(a full garbage collection costs ~0.25 s here).
+(a full garbage collection costs ~0.25 s here). For the configurations with a frozen
+encoder (crops, points) a fourth number is the encoder alone on the ``--batch`` frames'
+prepared inputs, in this process: a ceiling that no arrangement of the rest of the
+transform can pass with these threads.
 
     python benchmarks/bench_scene_graphs.py [--seconds 5] [--processes 2]
         [--out results/scene_graphs.json]
@@ -36,7 +39,7 @@ from _machine import machine_info
 from torch_geometric.transforms import BaseTransform
 
 from sir_pyg.data.synthetic import synthetic_observation
-from sir_pyg.data.transforms import apply_many, scene_graph_transform
+from sir_pyg.data.transforms import EncodedViewTransform, apply_many, scene_graph_transform
 from sir_pyg.data.vocabulary import LabelVocabulary
 from sir_pyg.encoders.inference import resolve_precision
 from sir_pyg.processes import no_full_gc
@@ -106,6 +109,27 @@ def in_processes(spec: tuple[Any, ...], processes: int, seconds: float) -> float
     return sum(rates)
 
 
+def encoder_ceiling(transform: BaseTransform, batch: list[Any], seconds: float) -> float | None:
+    """Frames/s of the transform's frozen encoders alone (summed time of each encoder
+    stage over the prepared inputs of ``batch``), or ``None`` without an encoder."""
+    stages = transform.transforms if hasattr(transform, "transforms") else [transform]
+    samples, total = batch, 0.0
+    for stage in stages:
+        if isinstance(stage, EncodedViewTransform) and stage.encoder is not None:
+            copies = [stage._copies(sample) for sample in samples]
+            inputs = torch.cat(
+                stage.inputs_many([(v, cam) for sample in copies for cam, v in sample.items()])
+            )
+            stage._encode(inputs)  # warm-up
+            calls, start = 0, time.perf_counter()
+            while calls < 1 or time.perf_counter() - start < seconds:
+                stage._encode(inputs)
+                calls += 1
+            total += (time.perf_counter() - start) / calls
+        samples = apply_many(stage, samples)
+    return len(batch) / total if total else None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seconds", type=float, default=5.0)
@@ -159,6 +183,8 @@ def main() -> None:
                 apply_many(transform, batch)
                 batched += len(batch)
         batched_rate = batched / (time.perf_counter() - start)
+        with torch.inference_mode(), no_full_gc():
+            ceiling = encoder_ceiling(transform, batch, args.seconds)
         parallel = (
             in_processes((*spec, args.batch, args.frames), args.processes, args.seconds)
             if args.processes > 0
@@ -170,11 +196,16 @@ def main() -> None:
             "batched_frames_per_s": batched_rate,
             "batched_frames": batched,
             "processes_frames_per_s": parallel,
+            "encoder_alone_frames_per_s": ceiling,
             "target_frames_per_s": target,
             "fraction_of_target": max(rate, batched_rate, parallel or 0.0) / target,
         }
         both = f", {parallel:8.1f} in {args.processes} processes" if parallel else ""
-        print(f"{name:>22}: {rate:8.1f} frames/s, {batched_rate:8.1f} batched{both}", flush=True)
+        enc = f", encoder alone {ceiling:8.1f}" if ceiling else ""
+        print(
+            f"{name:>22}: {rate:8.1f} frames/s, {batched_rate:8.1f} batched{both}{enc}",
+            flush=True,
+        )
     shutil.rmtree(tmp)
     meta = {
         "command": " ".join(sys.argv),
@@ -192,13 +223,15 @@ def main() -> None:
     args.out.write_text(json.dumps({"meta": meta, "results": results}, indent=1))
     print(
         f"\n| configuration | frames/s, one at a time | frames/s, {args.batch} per call "
-        f"| {args.batch} per call in {args.processes} processes | target | × target |"
+        f"| {args.batch} per call in {args.processes} processes | encoder alone "
+        f"| target | × target |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for name, r in results.items():
         print(
             f"| {name} | {r['frames_per_s']:.0f} | {r['batched_frames_per_s']:.0f} "
             f"| {_rate(r['processes_frames_per_s'])} "
+            f"| {_rate(r['encoder_alone_frames_per_s'])} "
             f"| {r['target_frames_per_s']} | {r['fraction_of_target']:.2f} |"
         )
 

@@ -42,12 +42,17 @@ def test_tiny_run_writes_one_at_a_time_and_batched_rates(tmp_path: Path) -> None
         assert row["batched_frames"] % 3 == 0 and row["batched_frames"] >= 3, name
         assert row["batched_frames_per_s"] > 0, name
         assert row["processes_frames_per_s"] is None, name  # --processes 0: not measured
+        ceiling = row["encoder_alone_frames_per_s"]
+        if name.startswith("label+box"):
+            assert ceiling is None, name  # no encoder
+        else:  # the encoder alone is at least as fast as the transform with it
+            assert ceiling > 0.5 * row["batched_frames_per_s"], name
         best = max(row["frames_per_s"], row["batched_frames_per_s"])
         assert row["fraction_of_target"] == best / row["target_frames_per_s"], name
     assert rows["label+box, split"]["target_frames_per_s"] == 2000
     assert rows["crop+box, split, no stem pool"]["target_frames_per_s"] == 500
     assert "| label+box, split |" in stdout and "3 per call" in stdout
-    assert "× target" in stdout
+    assert "× target" in stdout and "| encoder alone |" in stdout
     assert payload["meta"]["cpu_count"] == os.cpu_count()  # which machine made the numbers
     assert isinstance(payload["meta"].get("cpu_flags", []), list)
 
