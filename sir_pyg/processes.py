@@ -26,7 +26,9 @@ def no_full_gc() -> Iterator[None]:
     Lightning imported that is ~400,000 objects, 0.25 s on a 2 GHz core. Objects that a
     loop holds briefly (a batch of frames and their graphs) survive young collections
     and count towards the next full one, so a loop that makes many small objects runs
-    one every ~1,000 scene graphs: 19 % of a label+box cache build's time (measured).
+    one every ~1,000 scene graphs: 19 % of the time of the batched label+box transform
+    in the scene-graph benchmark's loop (measured; less in a cache build, where reading the
+    demo file takes most of the time).
     Only cyclic garbage waits longer (the scene-graph transforms make almost none);
     memory freed by reference counting is freed as before. Nestable; restores the
     previous thresholds, also on error.
