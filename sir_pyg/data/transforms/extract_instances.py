@@ -189,7 +189,7 @@ class ExtractInstances(BaseTransform):
         return work[:, :height]
 
     def _instances_many(
-        self, segs: list[np.ndarray], bounds: list[int] | None = None
+        self, segs: list[np.ndarray], bounds: list[int]
     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per label image: cleaned masks ``[N, H, W]`` bool, ids ``[N]`` int64 (ascending)
         and tight boxes ``[N, 4]`` int64 (x0, y0, x1, y1; max exclusive); images of one
@@ -200,7 +200,7 @@ class ExtractInstances(BaseTransform):
         for i, seg in enumerate(segs):
             by_shape.setdefault(seg.shape, []).append(i)
         for members in by_shape.values():
-            bound = max(bounds[i] for i in members) if bounds is not None else 2**8
+            bound = max(bounds[i] for i in members)
             top = bound if bound < 2**8 else max(int(segs[i].max(initial=0)) for i in members)
             # OpenCV's morphology takes uint8, uint16 or floats; float32 holds ids exactly
             # up to 2**24, float64 up to 2**53 (validated ids are >= 0).
