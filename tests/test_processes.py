@@ -36,9 +36,17 @@ def _churn() -> None:
             batch = []
 
 
-def test_no_full_collection_inside_and_as_usual_outside():
-    if not gc.isenabled():
-        pytest.skip("the garbage collector is disabled in this process")
+@pytest.fixture
+def collector_on():
+    """Automatic collection switched on for the test (and back off if it was off)."""
+    was_on = gc.isenabled()
+    gc.enable()
+    yield
+    if not was_on:
+        gc.disable()
+
+
+def test_no_full_collection_inside_and_as_usual_outside(collector_on):
     before = gc.get_threshold()
     with no_full_gc():
         inside = _full_collections(_churn)
@@ -50,7 +58,7 @@ def test_no_full_collection_inside_and_as_usual_outside():
 
 def test_cycles_are_still_collected_once_it_has_left():
     class Node:
-        pass
+        """A member of a reference cycle."""
 
     with no_full_gc():
         a, b = Node(), Node()
@@ -65,7 +73,7 @@ def test_nested_and_restored_on_error():
     before = gc.get_threshold()
     with pytest.raises(RuntimeError, match="boom"), no_full_gc():
         with no_full_gc():
-            pass
-        assert gc.get_threshold()[2] > before[2]
+            assert gc.get_threshold()[2] > before[2]
+        assert gc.get_threshold()[2] > before[2]  # the outer block still holds it
         raise RuntimeError("boom")
     assert gc.get_threshold() == before
