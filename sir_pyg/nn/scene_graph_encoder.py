@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sir_pyg import constants as c
-from sir_pyg.compile_fallback import warn_compile_failed
+from sir_pyg.compile_fallback import CompileGaveUpError, FallbackCompiled, compile_attempts, on_cpu
 from sir_pyg.nn._validation import check_batch, check_finite, check_shape, tracing
 from sir_pyg.nn.film_decoder import FiLMDecoder
 from sir_pyg.nn.instruction_grounding_loss import (
@@ -334,8 +334,7 @@ class SceneGraphEncoder(nn.Module):
         if compiled is not None and not self.training:
             try:
                 node_mask, embedding, node_embedding = compiled(*args)
-            except Exception as err:  # no working compiler here: encode eagerly from now on
-                warn_compile_failed(type(self).__name__, "encoder", "encoding eagerly", err)
+            except CompileGaveUpError:  # no working compiler here: encode eagerly from now on
                 self.__dict__["_compiled_encode"] = None
                 node_mask, embedding, node_embedding = self._encode(*args)
         else:
@@ -362,25 +361,31 @@ class SceneGraphEncoder(nn.Module):
         embedding, node_embedding = self.embed(x, edge_index, node_mask, edge_attr)
         return node_mask, embedding, node_embedding
 
-    def compile_for_inference(self, **options: Any) -> bool:
+    def compile_for_inference(self, cpp_wrapper: bool | None = None, **options: Any) -> bool:
         """Compile node selection and embedding with :func:`torch.compile` (dynamic
         shapes: graphs of any size share the compiled code; graph breaks allowed) for the
         control step, where a batch of one or two small graphs is bound by per-op
         overhead: about 2.5× faster on a 2-core CPU (6.4 → 2.6 ms for the two views of the
         default job) after a one-time compilation of ≈ 30 s. Input checks and the
         auxiliary losses stay eager; training-mode calls are not affected. The ``random``
-        variant (a seeded generator) is not compiled. If compiling fails, a
-        ``RuntimeWarning`` is raised once and encoding continues eagerly. Returns whether
-        the encoder is compiled.
+        variant (a seeded generator) is not compiled. If compiling fails, it is compiled
+        again without the C++ wrapper (where that was tried), then encoding continues
+        eagerly, with a ``RuntimeWarning`` at each step. Returns whether the encoder is
+        compiled.
 
         Args:
+            cpp_wrapper (bool, optional): Try Inductor's C++ wrapper first. ``None``: on
+                CPU with the Inductor backend and no ``mode``
+                (:func:`~sir_pyg.compile_fallback.compile_attempts`). (default: ``None``)
             **options: passed to :func:`torch.compile` (``mode``, ``backend``, ...).
         """
         if self.variant == c.VARIANT_RANDOM:
             return False
-        kwargs: dict[str, Any] = {"dynamic": True, **options}
+        attempts = compile_attempts({"dynamic": True}, options, cpp_wrapper, on_cpu(self))
         # Kept out of the module's attributes proper: not a submodule, not in state_dict.
-        self.__dict__["_compiled_encode"] = torch.compile(self._encode, **kwargs)
+        self.__dict__["_compiled_encode"] = FallbackCompiled(
+            self._encode, attempts, type(self).__name__, "encoder", "encoding eagerly"
+        )
         return True
 
     @property

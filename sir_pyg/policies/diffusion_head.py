@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from sir_pyg import constants as c
-from sir_pyg.compile_fallback import warn_compile_failed
+from sir_pyg.compile_fallback import CompileGaveUpError, FallbackCompiled, compile_attempts, on_cpu
 from sir_pyg.policies.base import ActionHead
 
 
@@ -371,8 +371,7 @@ class DiffusionHead(ActionHead):
             try:
                 out: Tensor = compiled(cond, noise)
                 return out
-            except Exception as err:  # no working compiler here: sample eagerly from now on
-                warn_compile_failed("DiffusionHead", "sampler", "sampling eagerly", err)
+            except CompileGaveUpError:  # no working compiler here: sample eagerly from now on
                 self.__dict__["_compiled_sampler"] = None
         return self._integrate(cond, noise)
 
@@ -397,24 +396,36 @@ class DiffusionHead(ActionHead):
             a = d if s_next == 0 else a + ((s_next - s) / s) * (a - d)
         return a
 
-    def compile_sampler(self, **options: Any) -> DiffusionHead:
+    def compile_sampler(self, cpp_wrapper: bool | None = None, **options: Any) -> DiffusionHead:
         """Compile the sampler with :func:`torch.compile` (static shapes, whole graph) for
-        inference: about 2× faster sampling on CPU, where a small head is bound by per-op
-        overhead. The first call compiles (about 80 s on 2 CPU cores; a few seconds when
-        Inductor's on-disk cache has the graph); new batch or condition shapes compile
-        again. Training-mode calls stay eager. If compiling fails (e.g. no C++ compiler),
-        a ``RuntimeWarning`` is raised once and sampling continues eagerly.
+        inference, where a small head is bound by per-op overhead. On 2 CPU cores (Zen 1,
+        1 thread, the default head) sampling took 44.6 ms eagerly, 23.7 ms compiled and
+        15.0 ms compiled with Inductor's C++ wrapper (``cpp_wrapper``: the compiled graph
+        calls its kernels from C++ instead of Python), with identical outputs. The first
+        call compiles: about 80 s on 2 cores without the wrapper and 3.5 min with it (10–15
+        s either way when Inductor's on-disk cache has the graph); new batch or condition
+        shapes compile again. Training-mode calls stay eager. If compiling with the wrapper
+        fails, the sampler is compiled without it; if that fails too (e.g. no C++
+        compiler), sampling continues eagerly; each step warns once (``RuntimeWarning``).
 
         Args:
+            cpp_wrapper (bool, optional): Compile with Inductor's C++ wrapper first (falling
+                back to the same settings without it). ``None``: on a CPU head with the
+                Inductor backend and no ``mode``
+                (:func:`~sir_pyg.compile_fallback.compile_attempts`). (default: ``None``)
             **options: passed to :func:`torch.compile` (``mode``, ``backend``, ...).
 
         Returns:
             ``self``.
         """
-        kwargs: dict[str, Any] = {"dynamic": False, "fullgraph": True, **options}
+        attempts = compile_attempts(
+            {"dynamic": False, "fullgraph": True}, options, cpp_wrapper, on_cpu(self)
+        )
         _schedule(self)  # filled before tracing: the compiled graph reads it as constants
         # Kept out of the module's attributes proper: not a submodule, not in state_dict.
-        self.__dict__["_compiled_sampler"] = torch.compile(self._integrate, **kwargs)
+        self.__dict__["_compiled_sampler"] = FallbackCompiled(
+            self._integrate, attempts, type(self).__name__, "sampler", "sampling eagerly"
+        )
         return self
 
     @property

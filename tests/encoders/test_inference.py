@@ -162,3 +162,6 @@ def test_compiled_crop_encoder_equals_eager(tmp_path: Path) -> None:
         torch.testing.assert_close(
             compiled._encode(crops), eager._encode(crops), atol=1e-4, rtol=1e-4
         )
+    # no fallback taken: still the first settings, Inductor's C++ wrapper on this CPU
+    settings = compiled.__dict__["_compiled"].settings
+    assert settings["options"] == {"freezing": True, "cpp_wrapper": True}

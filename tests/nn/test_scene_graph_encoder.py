@@ -653,7 +653,8 @@ def test_compiled_encoder_equals_eager_on_graphs_of_any_size(variant: str) -> No
         want = [encode(enc, b) for b in batches]
         assert enc.compile_for_inference()
         got = [encode(enc, b) for b in batches]
-    assert enc.compiled  # no fallback
+    assert enc.compiled  # no fallback, not even to the plain Inductor settings:
+    assert enc.__dict__["_compiled_encode"].settings["options"] == {"cpp_wrapper": True}
     for w, g in zip(want, got):
         torch.testing.assert_close(g.embedding, w.embedding, atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(g.node_embedding, w.node_embedding, atol=1e-5, rtol=1e-5)

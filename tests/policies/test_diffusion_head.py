@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import pytest
 import torch
@@ -195,6 +196,60 @@ def test_compiled_sampler_falls_back_to_eager_with_a_warning() -> None:
     torch.testing.assert_close(h.sample(cond, generator=torch.Generator().manual_seed(0)), want)
 
 
+def _eager_without_cpp_wrapper(gm, example_inputs, options=None):  # type: ignore[no-untyped-def]
+    """A backend that runs the graph eagerly but cannot build a C++ wrapper."""
+    if (options or {}).get("cpp_wrapper"):
+        raise RuntimeError("cannot build the C++ wrapper here")
+    return gm.forward
+
+
+def test_compiled_sampler_falls_back_to_compiling_without_the_cpp_wrapper() -> None:
+    h = head().eval()
+    cond = torch.randn(2, 3, 16)
+    want = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    h.compile_sampler(cpp_wrapper=True, backend=_eager_without_cpp_wrapper)
+    with pytest.warns(RuntimeWarning, match="failed.*compiling it without the C\\+\\+ wrapper"):
+        got = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(got, want)
+    assert h.compiled  # compiled with the plain settings, not eager
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # settled: no further warning
+        torch.testing.assert_close(h.sample(cond, generator=torch.Generator().manual_seed(0)), want)
+    # Both settings failing: two warnings, then eager for good.
+    h.compile_sampler(cpp_wrapper=True, backend=_failing_backend)
+    with pytest.warns(RuntimeWarning) as record:
+        got = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    assert [str(w.message).split("; ")[-1] for w in record] == [
+        "compiling it without the C++ wrapper",
+        "sampling eagerly",
+    ]
+    torch.testing.assert_close(got, want)
+    assert not h.compiled
+
+
+def test_compiled_sampler_uses_the_cpp_wrapper_by_default_on_cpu(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    calls: list[dict[str, object]] = []
+
+    def record(fn: object, **kwargs: object) -> object:
+        calls.append(kwargs)
+        return fn
+
+    monkeypatch.setattr(torch, "compile", record)
+    h = head().eval()
+    h.compile_sampler()
+    assert calls[-1] == {"dynamic": False, "fullgraph": True, "options": {"cpp_wrapper": True}}
+    h.compile_sampler(mode="max-autotune")  # other settings given: taken as they are
+    assert calls[-1] == {"dynamic": False, "fullgraph": True, "mode": "max-autotune"}
+    h.compile_sampler(cpp_wrapper=False)
+    assert calls[-1] == {"dynamic": False, "fullgraph": True}
+    h.compile_sampler(options={"freezing": True})  # Inductor options: the wrapper added
+    assert calls[-1]["options"] == {"freezing": True, "cpp_wrapper": True}
+    h.compile_sampler(backend="eager")
+    assert calls[-1] == {"dynamic": False, "fullgraph": True, "backend": "eager"}
+
+
 @pytest.mark.slow
 def test_compiled_sampler_equals_eager() -> None:
     h = head(decoder_layers=1).eval()
@@ -202,9 +257,12 @@ def test_compiled_sampler_equals_eager() -> None:
         p.data.normal_(0, 0.2)
     cond = torch.randn(2, 3, 16)
     want = h.sample(cond, generator=torch.Generator().manual_seed(0))
-    h.compile_sampler()
-    got = h.sample(cond, generator=torch.Generator().manual_seed(0))
+    h.compile_sampler()  # with Inductor's C++ wrapper on this CPU
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no fallback taken
+        got = h.sample(cond, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert h.__dict__["_compiled_sampler"].settings["options"] == {"cpp_wrapper": True}
     # the weights are inputs of the compiled graph, not constants: new weights are used
     with torch.no_grad():
         h.action_out.bias.add_(1.0)

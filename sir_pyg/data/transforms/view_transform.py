@@ -11,7 +11,7 @@ from torch import Tensor, nn
 from torch_geometric.data import Data
 from torch_geometric.transforms import BaseTransform
 
-from sir_pyg.compile_fallback import warn_compile_failed
+from sir_pyg.compile_fallback import CompileGaveUpError, FallbackCompiled, compile_attempts, on_cpu
 from sir_pyg.data.transforms.extract_instances import Views
 from sir_pyg.data.transforms.view_nodes import ViewNodes
 
@@ -99,18 +99,30 @@ class EncodedViewTransform(ViewTransform):
     #: static-shape graphs cover every node count (each new size compiles once).
     compile_multiple: int = 8
 
-    def compile_encoder(self, **options: Any) -> bool:
+    def compile_encoder(self, cpp_wrapper: bool | None = None, **options: Any) -> bool:
         """Compile the frozen encoder with :func:`torch.compile` (static shapes, Inductor
         ``freezing``: weights folded in as constants, fused convolutions) for the control
         step; returns whether there is an encoder to compile. Batches are padded to a
         multiple of :attr:`compile_multiple` rows (the padding is cut off again), so node
-        counts from 1 to 8 share one compiled graph. If compiling fails, a
-        ``RuntimeWarning`` is raised once and the encoder runs eagerly. Only for frozen
-        encoders that are not changed afterwards (inference copies)."""
+        counts from 1 to 8 share one compiled graph. If compiling fails, it is compiled
+        again without the C++ wrapper (where that was tried), then the encoder runs
+        eagerly, with a ``RuntimeWarning`` at each step. Only for frozen encoders that are
+        not changed afterwards (inference copies).
+
+        Args:
+            cpp_wrapper (bool, optional): Try Inductor's C++ wrapper first. ``None``: on
+                CPU with the Inductor backend and no ``mode``
+                (:func:`~sir_pyg.compile_fallback.compile_attempts`). (default: ``None``)
+            **options: passed to :func:`torch.compile` (``options`` replaces the
+                ``freezing`` setting).
+        """
         if self.encoder is None:
             return False
-        kwargs: dict[str, Any] = {"dynamic": False, "options": {"freezing": True}, **options}
-        self.__dict__["_compiled"] = torch.compile(self.encoder, **kwargs)
+        base: dict[str, Any] = {"dynamic": False, "options": {"freezing": True}}
+        attempts = compile_attempts(base, options, cpp_wrapper, on_cpu(self.encoder))
+        self.__dict__["_compiled"] = FallbackCompiled(
+            self.encoder, attempts, type(self).__name__, "encoder", "encoding eagerly"
+        )
         return True
 
     def _encode_compiled(self, compiled: Any, inputs: Tensor, dtype: torch.dtype) -> Tensor:
@@ -123,8 +135,7 @@ class EncodedViewTransform(ViewTransform):
                 if n % m:
                     x = torch.cat([x, x.new_zeros(m - n % m, *x.shape[1:])])
                 parts.append(compiled(x)[:n].float())
-        except Exception as err:  # no working compiler here: run eagerly from now on
-            warn_compile_failed(type(self).__name__, "encoder", "encoding eagerly", err)
+        except CompileGaveUpError:  # no working compiler here: run eagerly from now on
             self.__dict__["_compiled"] = None
             return self._encode(inputs)
         return torch.cat(parts)
