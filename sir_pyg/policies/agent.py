@@ -100,9 +100,11 @@ class PolicyAgent:
             transform's frozen node encoders
             (:meth:`~sir_pyg.data.transforms.EncodedViewTransform.compile_encoder`): about
             2× faster sampling, 2.5× faster graph encoding and ~1.5× faster crop features
-            on CPU after a one-time compilation (~2 min on 2 cores, less with a warm
-            Inductor cache); for long deployments, not short evaluations.
-            (default: ``False``)
+            on CPU after a one-time compilation at the first :meth:`plan`. On CPU each is
+            compiled with Inductor's C++ wrapper (less per-call overhead; falls back to
+            the plain settings, then to eager): 3.6 min for the default job on 2 cores
+            with an empty Inductor cache, ≈ 40 s with a warm one. For long deployments,
+            not short evaluations. (default: ``False``)
         policy_threads: CPU intra-op threads while the policy runs (graph encoder and
             action head), set with :func:`torch.set_num_threads` for the call and restored
             after it; the transform (the crop encoder's convolutions, which do gain from
