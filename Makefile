@@ -9,9 +9,21 @@ PYTEST_ARGS ?=
 
 .PHONY: venv system test test-all lint typecheck bench train clean
 
+# A new venv holds torch's CUDA build for this platform (7.4 GB measured): refuse to start
+# one on a disk that cannot take it, instead of failing deep inside pip with ENOSPC.
+VENV_MIN_FREE_GB ?= 8
+
 # (Re)install when pyproject.toml changes; the stamp is per extras set.
 $(STAMP): pyproject.toml
-	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@if ! test -x $(PY); then \
+		dir=$$(dirname "$(abspath $(VENV))"); \
+		free_kb=$$(df -Pk "$$dir" | awk 'NR == 2 {print $$4}'); \
+		if [ "$$free_kb" -lt $$(( $(VENV_MIN_FREE_GB) * 1024 * 1024 )) ]; then \
+			echo "error: $$(( free_kb / 1024 / 1024 )) GB free under $$dir; the virtual environment $(VENV) needs about $(VENV_MIN_FREE_GB) GB (torch's wheels). Free some space, or set VENV=<a path on a larger disk>." >&2; \
+			exit 1; \
+		fi; \
+		$(PYTHON) -m venv $(VENV); \
+	fi
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[$(EXTRAS)]"
 	$(PY) -c "import torch, torch_geometric, lightning, sir_pyg; print('torch', torch.__version__, '| pyg', torch_geometric.__version__, '| lightning', lightning.__version__)"
