@@ -267,10 +267,12 @@ class SceneGraphEncoder(nn.Module):
         goal: Tensor,
         k: Tensor | None = None,
         num_graphs: int | None = None,
+        max_num_nodes: int | None = None,
     ) -> NodeMask:
-        """Score the nodes and choose the sub-graph (no GNN); see :meth:`forward`."""
+        """Score the nodes and choose the sub-graph (no GNN); see :meth:`forward`
+        (``max_num_nodes``: the largest graph's node count, when known)."""
         if self.scorer is not None:
-            score = self.scorer(x, batch, goal, num_graphs=num_graphs)
+            score = self.scorer(x, batch, goal, num_graphs=num_graphs, max_num_nodes=max_num_nodes)
         else:
             score = x.new_ones(x.size(0))
         if self.variant == c.VARIANT_SIR and k is None:
@@ -329,7 +331,10 @@ class SceneGraphEncoder(nn.Module):
                 the batch). (default: ``True``)
         """
         num_graphs = self._check_inputs(x, edge_index, batch, goal, edge_attr, k, relevant)
-        args = (x, edge_index, batch, goal, edge_attr, k, num_graphs)
+        # The largest graph's size, found here, eagerly: the scorer's dense batch needs it,
+        # and reading it inside the compiled `_encode` would break its graph.
+        max_num_nodes = int(torch.bincount(batch, minlength=num_graphs).max()) if x.size(0) else 1
+        args = (x, edge_index, batch, goal, edge_attr, k, num_graphs, max_num_nodes)
         compiled = self.__dict__.get("_compiled_encode")
         if compiled is not None and not self.training:
             try:
@@ -354,10 +359,11 @@ class SceneGraphEncoder(nn.Module):
         edge_attr: Tensor | None,
         k: Tensor | None,
         num_graphs: int,
+        max_num_nodes: int,
     ) -> tuple[NodeMask, Tensor, Tensor]:
         """:meth:`select` then :meth:`embed` (the part :meth:`compile_for_inference`
-        compiles)."""
-        node_mask = self.select(x, batch, goal, k, num_graphs)
+        compiles: one graph, no host sync)."""
+        node_mask = self.select(x, batch, goal, k, num_graphs, max_num_nodes)
         embedding, node_embedding = self.embed(x, edge_index, node_mask, edge_attr)
         return node_mask, embedding, node_embedding
 

@@ -644,6 +644,22 @@ def test_random_variant_is_not_compiled() -> None:
     assert not enc.compile_for_inference(backend=_failing_backend) and not enc.compiled
 
 
+@pytest.mark.parametrize(
+    "variant", [c.VARIANT_SIR, c.VARIANT_NONE, c.VARIANT_NAIVE, c.VARIANT_TOPK]
+)
+def test_compiled_part_traces_as_one_graph(variant: str) -> None:
+    # The host syncs (graph count, largest graph) happen before `_encode`, so Dynamo
+    # takes it whole: one graph, no Python between compiled pieces. (`threshold` keeps a
+    # data-dependent number of nodes, a dynamic-shape operator: it breaks there.)
+    enc = make_encoder(variant).eval()
+    b = make_batch([8, 5])
+    args = (b.x, b.edge_index, b.batch, b.goal, b.edge_attr, b.k, 2, 8)
+    with torch.no_grad():
+        explained = torch._dynamo.explain(enc._encode)(*args)
+    assert explained.graph_break_count == 0, explained.break_reasons
+    assert explained.graph_count == 1
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("variant", [c.VARIANT_SIR, c.VARIANT_NONE])
 def test_compiled_encoder_equals_eager_on_graphs_of_any_size(variant: str) -> None:
