@@ -369,7 +369,8 @@ class SceneGraphEncoder(nn.Module):
 
     def compile_for_inference(self, cpp_wrapper: bool | None = None, **options: Any) -> bool:
         """Compile node selection and embedding with :func:`torch.compile` (dynamic
-        shapes: graphs of any size share the compiled code; graph breaks allowed) for the
+        shapes: graphs of any size share the compiled code; one graph, as the host syncs
+        happen before it, except for ``threshold``'s data-dependent node count) for the
         control step, where a batch of one or two small graphs is bound by per-op
         overhead: about 2.5× faster on a 2-core CPU (6.4 → 2.6 ms for the two views of the
         default job) after a one-time compilation of ≈ 30 s. Input checks and the
