@@ -11,7 +11,13 @@ from typing import Any
 import torch
 from torch import nn
 
-__all__ = ["CompileGaveUpError", "FallbackCompiled", "compile_attempts", "warn_compile_failed"]
+__all__ = [
+    "CompileGaveUpError",
+    "FallbackCompiled",
+    "compile_attempts",
+    "on_cpu",
+    "warn_compile_failed",
+]
 
 _WITHOUT_CPP_WRAPPER = "compiling it without the C++ wrapper"
 
@@ -107,14 +113,14 @@ class FallbackCompiled:
                 if self.index >= len(self.attempts):
                     warn_compile_failed(self.owner, self.what, self.eager, err)
                     raise CompileGaveUpError(f"{self.owner}: no compile setting worked") from err
-                failed, settings = self.attempts[self.index - 1], self.attempts[self.index]
+                failed, settings = self.attempts[self.index - 1], self.settings
                 step = (
                     _WITHOUT_CPP_WRAPPER
                     if _cpp_wrapper(failed) and not _cpp_wrapper(settings)
                     else f"compiling it with {settings}"
                 )
                 warn_compile_failed(self.owner, self.what, step, err)
-                self.compiled = torch.compile(self.fn, **self.attempts[self.index])
+                self.compiled = torch.compile(self.fn, **settings)
 
     def __repr__(self) -> str:
         return f"{self.__class__.__name__}({self.owner}.{self.what}, settings={self.settings})"

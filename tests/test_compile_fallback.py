@@ -65,15 +65,16 @@ def _double(x: torch.Tensor) -> torch.Tensor:
     return x * 2 + 1
 
 
+def _fallback(fail_with_cpp: bool, fail_without: bool, calls: list[bool]) -> FallbackCompiled:
+    """``_double`` compiled with the C++ wrapper first, through a recording backend."""
+    backend = _backend(fail_with_cpp, fail_without, calls)
+    attempts = compile_attempts({"backend": backend}, {}, True, True)
+    return FallbackCompiled(_double, attempts, "Owner", "thing", "running eagerly")
+
+
 def test_first_setting_works_no_warning() -> None:
     calls: list[bool] = []
-    f = FallbackCompiled(
-        _double,
-        compile_attempts({"backend": _backend(False, False, calls)}, {}, True, True),
-        "Owner",
-        "thing",
-        "running eagerly",
-    )
+    f = _fallback(False, False, calls)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         torch.testing.assert_close(f(torch.ones(3)), torch.full((3,), 3.0))
@@ -83,13 +84,7 @@ def test_first_setting_works_no_warning() -> None:
 
 def test_falls_back_to_the_next_setting_then_gives_up() -> None:
     calls: list[bool] = []
-    f = FallbackCompiled(
-        _double,
-        compile_attempts({"backend": _backend(True, False, calls)}, {}, True, True),
-        "Owner",
-        "thing",
-        "running eagerly",
-    )
+    f = _fallback(True, False, calls)
     x = torch.arange(4.0)
     with pytest.warns(RuntimeWarning, match=r"Owner: the compiled thing failed .*cannot build"):
         torch.testing.assert_close(f(x), _double(x))
@@ -98,13 +93,7 @@ def test_falls_back_to_the_next_setting_then_gives_up() -> None:
     assert calls == [True, False]
 
     calls.clear()
-    g = FallbackCompiled(
-        _double,
-        compile_attempts({"backend": _backend(True, True, calls)}, {}, True, True),
-        "Owner",
-        "thing",
-        "running eagerly",
-    )
+    g = _fallback(True, True, calls)
     with pytest.warns(RuntimeWarning) as record, pytest.raises(CompileGaveUpError):
         g(x)
     assert [str(w.message).rsplit("; ", 1)[-1] for w in record] == [

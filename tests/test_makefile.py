@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 from pathlib import Path
-
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
 def test_new_venv_needs_free_disk_space(tmp_path: Path) -> None:
     venv = tmp_path / "venv"
     proc = subprocess.run(

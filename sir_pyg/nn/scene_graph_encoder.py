@@ -331,19 +331,21 @@ class SceneGraphEncoder(nn.Module):
                 the batch). (default: ``True``)
         """
         num_graphs = self._check_inputs(x, edge_index, batch, goal, edge_attr, k, relevant)
-        # The largest graph's size, found here, eagerly: the scorer's dense batch needs it,
-        # and reading it inside the compiled `_encode` would break its graph.
-        max_num_nodes = int(torch.bincount(batch, minlength=num_graphs).max()) if x.size(0) else 1
-        args = (x, edge_index, batch, goal, edge_attr, k, num_graphs, max_num_nodes)
         compiled = self.__dict__.get("_compiled_encode")
         if compiled is not None and not self.training:
+            # The largest graph's size, read here, eagerly: the scorer's dense batch needs
+            # it, and reading it inside the compiled `_encode` would break its graph.
+            largest = int(torch.bincount(batch, minlength=num_graphs).max()) if x.size(0) else 1
+            args = (x, edge_index, batch, goal, edge_attr, k, num_graphs, largest)
             try:
                 node_mask, embedding, node_embedding = compiled(*args)
             except CompileGaveUpError:  # no working compiler here: encode eagerly from now on
                 self.__dict__["_compiled_encode"] = None
                 node_mask, embedding, node_embedding = self._encode(*args)
-        else:
-            node_mask, embedding, node_embedding = self._encode(*args)
+        else:  # eager: the scorer finds the largest graph itself
+            node_mask, embedding, node_embedding = self._encode(
+                x, edge_index, batch, goal, edge_attr, k, num_graphs, None
+            )
         if compute_losses:
             losses, aux = self.auxiliary_losses(node_mask, relevant)
         else:
@@ -359,7 +361,7 @@ class SceneGraphEncoder(nn.Module):
         edge_attr: Tensor | None,
         k: Tensor | None,
         num_graphs: int,
-        max_num_nodes: int,
+        max_num_nodes: int | None,
     ) -> tuple[NodeMask, Tensor, Tensor]:
         """:meth:`select` then :meth:`embed` (the part :meth:`compile_for_inference`
         compiles: one graph, no host sync)."""
