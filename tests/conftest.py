@@ -18,6 +18,16 @@ TINY_STEPS = 14
 TINY_DEMOS = 3
 
 
+class WritesAFile:
+    """Unpickling this runs ``Path.touch`` on the marker: code executed by a load."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):  # type: ignore[no-untyped-def]
+        return (Path.touch, (self.marker,))
+
+
 def tiny_observation(seed: int, t: int, instruction: str = "lift the cube") -> Observation:
     """A ray-cast observation renamed to the suite's cameras, with proprioception."""
     obs = synthetic_observation(seed=seed, num_objects=3, size=48)

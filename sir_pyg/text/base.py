@@ -99,7 +99,8 @@ class EmbeddingCache:
         goals = cache.lookup([demo.lang for demo in demos])   # [num_demos, dim]
         torch.save(cache.state_dict(), processed_dir / "lang.pt")
         ...
-        cache = EmbeddingCache.from_state_dict(torch.load(processed_dir / "lang.pt"))
+        state = torch.load(processed_dir / "lang.pt", weights_only=True)
+        cache = EmbeddingCache.from_state_dict(state)
         data.goal = cache[instruction].unsqueeze(0)            # goal [1, dim]
 
     Args:

@@ -18,6 +18,7 @@ from sir_pyg.data.scene_graph_config import SceneGraphConfig
 from sir_pyg.policies.base import ObsBatch, RolloutAgent
 from sir_pyg.policies.builders import HEADS, OBSERVATIONS, build_policy
 from sir_pyg.policies.policy import Policy, reference_view
+from sir_pyg.safe_load import load_torch_file
 from sir_pyg.training.schedule import warmup_step_decay
 
 
@@ -344,13 +345,28 @@ def _tuples(d: dict[str, Any]) -> dict[str, Any]:
 
 
 def load_agent(
-    checkpoint: str, seed: int = 0, compile: bool = False, policy_threads: int | None = None
+    checkpoint: str,
+    seed: int = 0,
+    compile: bool = False,
+    policy_threads: int | None = None,
+    trust_checkpoint: bool = False,
 ) -> RolloutAgent:
     """A rollout agent from a Lightning checkpoint of :class:`PolicyModule` (``compile``
     and ``policy_threads``: :class:`~sir_pyg.policies.agent.PolicyAgent`'s, for
-    deployments: a one-time compilation, then a faster control step)."""
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    if "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
+    deployments: a one-time compilation, then a faster control step).
+
+    The checkpoint is read with ``torch.load(weights_only=True)``: the module saves plain
+    hyperparameters, so its own checkpoints need nothing more. A file holding other
+    pickled objects is refused (:class:`~sir_pyg.safe_load.UntrustedFileError`) unless
+    ``trust_checkpoint=True``, which runs whatever code its pickles name.
+
+    Raises:
+        FileNotFoundError: no such file.
+        UntrustedFileError: the file holds pickled objects and ``trust_checkpoint`` is off.
+        ValueError: not a readable torch file, or not a :class:`PolicyModule` checkpoint.
+    """
+    ckpt = load_torch_file(checkpoint, what="policy checkpoint", trust=trust_checkpoint)
+    if not isinstance(ckpt, dict) or "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
         raise ValueError(f"{checkpoint}: not a PolicyModule checkpoint (no hyper_parameters)")
     return AgentFactory(
         ckpt["hyper_parameters"],

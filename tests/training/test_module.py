@@ -13,13 +13,14 @@ import pytest
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 
+from sir_pyg.safe_load import UntrustedFileError
 from sir_pyg.training import AgentFactory, PolicyModule, load_agent, warmup_step_decay
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "policies"))
 import itertools
 
 from _tiny_policy import tiny_data, tiny_module
-from conftest import tiny_observation
+from conftest import WritesAFile, tiny_observation
 
 
 @pytest.fixture(scope="module")
@@ -83,6 +84,17 @@ def test_fit_then_checkpoint_gives_identical_actions(dm, tmp_path: Path) -> None
     assert not loaded.compiled  # type: ignore[attr-defined]
     assert load_agent(str(ckpt), policy_threads=1).policy_threads == 1  # type: ignore[attr-defined]
     assert loaded.policy_threads is None  # type: ignore[attr-defined]
+    # A checkpoint from elsewhere whose hyperparameters unpickle into code is refused.
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil.ckpt"
+    state = torch.load(ckpt, weights_only=True)
+    state["hyper_parameters"]["graph"] = WritesAFile(marker)
+    torch.save(state, evil)
+    with pytest.raises(
+        UntrustedFileError, match=r"checkpoint .*evil.ckpt.*trust_checkpoint"
+    ):
+        load_agent(str(evil))
+    assert not marker.exists()
     # The module also loads with Lightning's own loader, weights_only (plain hparams).
     again = PolicyModule.load_from_checkpoint(str(ckpt), weights_only=True)
     assert again.policy.normalizer.fitted
