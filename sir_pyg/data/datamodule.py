@@ -41,6 +41,10 @@ class DemoCollection:
             the expert's clean actions (DART-style recovery data). (default: ``0.0``)
         image_size: square image side. (default: ``128``)
         max_steps: control steps per attempt. (default: ``200``)
+        allow_partial: train on the demos collected when some slots stay empty after every
+            attempt (said in one warning); otherwise that stops the run with an error
+            naming the file and the count. A crashed collection always stops it.
+            (default: ``False``)
     """
 
     tasks: tuple[str, ...] = ("lift",)
@@ -50,6 +54,7 @@ class DemoCollection:
     noise: float = 0.0
     image_size: int = 128
     max_steps: int = 200
+    allow_partial: bool = False
 
 
 @dataclass(frozen=True)
@@ -181,7 +186,7 @@ class DemoDataModule(L.LightningDataModule):
             from sir_pyg.envs.collect import check_collection_settings, existing_slots
 
             col = self.collect
-            check_collection_settings(self.data_path, col.noise)
+            check_collection_settings(self.data_path, col.noise, col.seed)
             tasks = suite_tasks(col.tasks)
             wanted = {(t, i) for t in tasks for i in range(col.demos_per_task)}
             # Opening the file to continue it changes its mtime (and the scene-graph cache
@@ -229,11 +234,22 @@ class DemoDataModule(L.LightningDataModule):
             max_steps=col.max_steps,
             progress=self.progress,
         )
-        if not complete:
-            rank_zero_warn(
-                f"{self.data_path}: some demo slots stayed empty after every attempt (see the "
-                "collection report above); training goes on with the demos collected"
+        if complete:
+            return
+        from sir_pyg.envs.collect import existing_slots
+
+        wanted = {(t, i) for t in tasks for i in range(col.demos_per_task)}
+        empty = len(wanted - existing_slots(self.data_path))
+        if not col.allow_partial:
+            raise RuntimeError(
+                f"{self.data_path}: {empty} of {len(wanted)} demo slots stayed empty after "
+                "every attempt (see the collection report above); set "
+                "data.collect.allow_partial=true to train on the demos collected"
             )
+        rank_zero_warn(
+            f"{self.data_path}: {empty} of {len(wanted)} demo slots stayed empty; training on "
+            "the demos collected (data.collect.allow_partial)"
+        )
 
     def __getstate__(self) -> dict[str, Any]:
         # The Trainer of an earlier fit is not part of the data module: Lightning attaches

@@ -52,11 +52,13 @@ CLI::
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing as mp
 import os
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 import zlib
 from collections.abc import Callable, Iterator, Sequence
@@ -441,9 +443,11 @@ def _existing(out: Path) -> set[tuple[str, int]]:
     return done
 
 
-def check_collection_settings(out: str | os.PathLike[str], noise: float) -> None:
-    """Refuse a demo file whose demos were collected with other action-noise settings
-    (a missing file passes).
+def check_collection_settings(
+    out: str | os.PathLike[str], noise: float, seed: int | None = None
+) -> None:
+    """Refuse a demo file whose demos were collected with other action-noise settings or,
+    when ``seed`` is given, another base seed (a missing file passes).
 
     Raises:
         ValueError: naming the file, the first mismatching demo and both settings.
@@ -455,6 +459,13 @@ def check_collection_settings(out: str | os.PathLike[str], noise: float) -> None
             raw = reader.episode_meta(key).raw
             if "collector" not in raw:
                 continue  # not written by this collector: nothing to compare
+            base = raw.get("base_seed")
+            if seed is not None and base is not None and base != seed:
+                raise ValueError(
+                    f"{out}: demo {key!r} was collected with base seed {base}; this "
+                    f"collection asks for seed {seed}. Continuing the file would mix the two "
+                    "seeds' episodes under the same slots: use another file, or the same seed."
+                )
             have = float(raw.get("noise", 0.0))
             # Before DART labelling, noisy demos stored the executed (noisy) actions.
             labels = raw.get("action_labels", ACTION_LABELS if have == 0 else "executed")
@@ -546,7 +557,7 @@ def collect(
     env_args = {"env_name": ENV_NAME, "cameras": list(cams), "image_size": image_size}
     # Open (and clean) the file first: it checks env_args and drops half-written demos.
     DemoWriter(path, env_args=env_args, compression=compression).close()
-    check_collection_settings(path, noise)
+    check_collection_settings(path, noise, seed)
     done = _existing(path)
     report = CollectionReport(out=path, workers=workers)
     todo: list[tuple[str, int]] = []
@@ -621,18 +632,43 @@ def collect_in_subprocess(
         RuntimeError: the collection failed or was killed; the message carries its last
             error line and the command (the demos written before are kept: run it again).
     """
-    argv = [sys.executable, "-m", COLLECTOR, "--out", os.fspath(out), "--tasks", *tasks]
-    argv += ["--demos-per-task", str(demos_per_task), "--seed", str(seed)]
-    argv += ["--workers", str(workers), "--cameras", *cameras, "--image-size", str(image_size)]
-    argv += ["--noise", repr(float(noise)), "--max-steps", str(max_steps)]
-    argv += ["--max-attempts", str(max_attempts), "--parent-pid", str(os.getpid())]
-    argv += [] if progress else ["--no-progress"]
+    with tempfile.TemporaryDirectory(prefix="sir_pyg_collect_") as tmp:
+        result_file = Path(tmp) / "result.json"
+        argv = [sys.executable, "-m", COLLECTOR, "--out", os.fspath(out), "--tasks", *tasks]
+        argv += ["--demos-per-task", str(demos_per_task), "--seed", str(seed)]
+        argv += ["--workers", str(workers), "--cameras", *cameras]
+        argv += ["--image-size", str(image_size), "--noise", repr(float(noise))]
+        argv += ["--max-steps", str(max_steps), "--max-attempts", str(max_attempts)]
+        argv += ["--parent-pid", str(os.getpid()), "--result", os.fspath(result_file)]
+        argv += [] if progress else ["--no-progress"]
+        code, tail = _run_passing_stderr(argv)
+        result = _read_result(result_file)
+    shown = argv[: argv.index("--result")] + argv[argv.index("--result") + 2 :]
+    command = shlex.join(shown)  # without the temporary result file
+    if result is not None and result.get("status") in ("complete", "partial") and code in (0, 1):
+        return result["status"] == "complete"
+    if result is not None and result.get("status") == "error":
+        detail = f": error: {result.get('error', 'unknown error')}"
+    else:  # no result: the child crashed, was killed, or exited before collecting
+        lines = [ln.strip() for ln in tail.decode(errors="replace").replace("\r", "\n").split("\n")]
+        errors = [ln for ln in lines if "error:" in ln or "Error" in ln]
+        detail = f": {errors[-1]}" if errors else " (it reported no result)"
+    why = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
+    raise RuntimeError(
+        f"demo collection into {os.fspath(out)!r} failed ({why}){detail}; command: "
+        f"{command} (the demos written so far are kept; run it again to continue)"
+    )
+
+
+def _run_passing_stderr(argv: list[str]) -> tuple[int, bytes]:
+    """Run ``argv``, passing its stderr through as it comes (tqdm's ``\\r`` updates);
+    returns the exit code and the last 8 KiB of stderr."""
     proc = subprocess.Popen(argv, stderr=subprocess.PIPE)
     assert proc.stderr is not None
     tail = b""
     sink = getattr(sys.stderr, "buffer", None)
     try:
-        while chunk := os.read(proc.stderr.fileno(), 1 << 16):  # as it comes (tqdm's \r)
+        while chunk := os.read(proc.stderr.fileno(), 1 << 16):
             if sink is not None:
                 sink.write(chunk)
                 sink.flush()
@@ -643,17 +679,23 @@ def collect_in_subprocess(
         proc.kill()
         proc.wait()
         raise
-    code = proc.wait()
-    if code in (0, 1):  # 1: some slots stayed empty after max_attempts (in the report)
-        return code == 0
-    lines = [ln.strip() for ln in tail.decode(errors="replace").replace("\r", "\n").splitlines()]
-    errors = [ln for ln in lines if "error:" in ln or "Error" in ln]
-    why = f"killed by signal {-code}" if code < 0 else f"exit code {code}"
-    detail = f": {errors[-1]}" if errors else ""
-    raise RuntimeError(
-        f"demo collection into {os.fspath(out)!r} failed ({why}){detail}; command: "
-        f"{shlex.join(argv)} (the demos written so far are kept; run it again to continue)"
-    )
+    return proc.wait(), tail
+
+
+def _read_result(path: Path) -> dict[str, Any] | None:
+    """The child's outcome, or ``None`` when it wrote none (or an unreadable one)."""
+    try:
+        value = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
+def _write_result(path: Path, **result: Any) -> None:
+    """Write the outcome atomically: a reader sees the whole result or none."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(result), encoding="utf-8")
+    os.replace(tmp, path)
 
 
 # --- CLI -----------------------------------------------------------------------------------
@@ -687,6 +729,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     # Set by collect_in_subprocess: exit when that process dies (Linux).
     p.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument(
+        "--result",
+        type=Path,
+        default=None,
+        help="write the outcome here as JSON ({'status': 'complete' | 'partial' | 'error', "
+        "...}); an exit code alone cannot tell a partial collection from a crash",
+    )
     return p
 
 
@@ -700,6 +749,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         tasks = resolve_tasks(args.tasks)
     except ValueError as err:
         parser.error(str(err))
+
+    def outcome(**result: Any) -> None:
+        if args.result is not None:
+            _write_result(args.result, **result)
+
     try:
         report = collect(
             args.out,
@@ -714,10 +768,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=not args.no_progress,
             max_attempts=args.max_attempts,
         )
-    except (ValueError, RuntimeError) as err:
-        print(f"error: {err}", file=sys.stderr)
+    except Exception as err:  # every failure is reported as one, never as "partial"
+        message = f"{type(err).__name__}: {err}" if not isinstance(err, ValueError) else str(err)
+        outcome(status="error", error=message)
+        if os.environ.get("SIR_DEBUG"):
+            raise
+        print(f"error: {message}", file=sys.stderr)
         return 2
     print(report)
+    status = "complete" if report.missing == 0 else "partial"
+    outcome(status=status, written=report.written, missing=report.missing)
     return 0 if report.missing == 0 else 1
 
 

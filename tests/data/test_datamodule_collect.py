@@ -17,7 +17,7 @@ import pytest
 from sir_pyg.data.datamodule import DemoCollection, DemoDataModule, suite_tasks
 from sir_pyg.data.hdf5 import DemoReader, DemoWriter
 from sir_pyg.data.synthetic import synthetic_observation
-from sir_pyg.envs.collect import collect_in_subprocess
+from sir_pyg.envs.collect import check_collection_settings, collect_in_subprocess
 
 pytest.importorskip("robosuite")
 
@@ -158,3 +158,55 @@ def test_collection_processes_die_with_the_process_that_started_them(tmp_path: P
     for pid in left:  # do not leave orphans behind when the test fails
         os.kill(pid, signal.SIGKILL)
     assert left == []
+
+
+def test_crashed_collection_is_an_error_not_a_partial_success(tmp_path: Path) -> None:
+    """A collector that dies on an exception used to exit 1, the code of "some slots stayed
+    empty": the caller took the crash for a partial collection and went on."""
+    out = tmp_path / "demos.hdf5"
+    write(out, 2)
+    with open(out, "r+b") as f:
+        f.truncate(out.stat().st_size - 1)
+    with pytest.raises(RuntimeError) as info:
+        collect_in_subprocess(out, ["lift_red_cube"], 3, workers=1, progress=False)
+    msg = str(info.value)
+    assert f"demo collection into {str(out)!r} failed" in msg
+    assert "cannot be opened as an HDF5 demo file" in msg and "sir_pyg.data.repair" in msg
+    a_dir = tmp_path / "a_dir"
+    a_dir.mkdir()
+    with pytest.raises(RuntimeError, match=r"a_dir.*is a directory, not a demo file"):
+        collect_in_subprocess(a_dir, ["lift_red_cube"], 1, workers=1, progress=False)
+
+
+def test_partial_collection_stops_the_run_unless_asked_for(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "demos.hdf5"
+    write(path, 1)  # slot 0 of 2; the "collection" below leaves slot 1 empty
+    monkeypatch.setattr("sir_pyg.envs.collect.collect_in_subprocess", lambda *args, **kwargs: False)
+    col = DemoCollection(tasks=("lift_red_cube",), demos_per_task=2)
+    with pytest.raises(RuntimeError, match=r"1 of 2 demo slots stayed empty.*allow_partial=true"):
+        DemoDataModule(str(path), collect=col, progress=False).prepare_data()
+    partial = dataclasses.replace(col, allow_partial=True)
+    with pytest.warns(UserWarning, match=r"1 of 2 demo slots stayed empty; training on"):
+        DemoDataModule(str(path), collect=partial, progress=False).prepare_data()
+
+
+def test_resuming_with_another_seed_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "demos.hdf5"
+    with DemoWriter(path) as writer:
+        obs = [
+            dataclasses.replace(synthetic_observation(seed=t, size=32), task="lift_red_cube")
+            for t in range(3)
+        ]
+        meta = {"episode": 0, "base_seed": 3, "noise": 0.0, "collector": "sir_pyg.envs.collect"}
+        writer.append_demo(obs, np.zeros((3, 7), np.float32), extra_meta=meta)
+    check_collection_settings(path, 0.0, 3)
+    check_collection_settings(path, 0.0)  # no seed asked: not compared
+    with pytest.raises(
+        ValueError, match=r"demo 'demo_0' was collected with base seed 3; .* seed 4"
+    ):
+        check_collection_settings(path, 0.0, 4)
+    col = DemoCollection(tasks=("lift_red_cube",), demos_per_task=2, seed=4)
+    with pytest.raises(ValueError, match="base seed 3"):
+        DemoDataModule(str(path), collect=col, progress=False).prepare_data()
