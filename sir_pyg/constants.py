@@ -64,6 +64,9 @@ OBS_SEGMENTATION_SUFFIX = "_segmentation_instance"
 OBS_INTRINSICS_SUFFIX = "_intrinsics"
 OBS_EXTRINSICS_SUFFIX = "_extrinsics"
 OBS_PROPRIO = "robot0_proprio"
+#: Largest plausible depth in metres: MuJoCo's far plane for the embedded suite is a few
+#: metres, a real RGB-D camera's range tens; a larger value is a damaged file or a bug.
+MAX_DEPTH_M = 1000.0
 
 # --- rollout episode records (JSONL, one episode a line; read by sir_pyg/explain) -------
 REC_EPISODE_ID = "episode_id"

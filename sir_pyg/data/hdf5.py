@@ -19,6 +19,13 @@ here, ``task``, ``relevant`` (list of instance names) and ``id_to_name``
 instance segmentation must be re-rendered from ``states`` (:meth:`DemoReader.observation`
 says so; :meth:`DemoReader.has_scene_graph_keys` tells beforehand).
 
+Integrity: every dataset is written with HDF5's Fletcher-32 checksum filter, so a flipped
+byte in a chunk is detected when it is read instead of coming back as a wrong value. Every
+read names the file, the demo and the key; each demo's per-step datasets are checked
+against its step count (``num_samples``), actions for dtype, shape and finiteness, and
+each step against the observation contract (depth within ``(0, MAX_DEPTH_M]``). A damaged
+file is salvaged demo by demo with ``python -m sir_pyg.data.repair`` (:mod:`.repair`).
+
 Crash safety: :class:`DemoWriter` writes each demo under ``data/_tmp_demo_N``, renames it to
 ``demo_N`` and flushes only once it is complete, and deletes leftover ``_tmp_*`` groups when it
 opens a file. Readers never list ``_tmp_*`` groups, so a killed collector leaves no half demo
@@ -28,14 +35,15 @@ file; the flush happens once per demo, so that window is short.)
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import os
 import re
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import h5py
 import numpy as np
@@ -67,6 +75,7 @@ ATTR_ENV_ARGS = "env_args"
 ATTR_TOTAL = "total"
 ATTR_NUM_SAMPLES = "num_samples"
 
+_M = TypeVar("_M", bound=Callable[..., Any])
 _DEMO_RE = re.compile(rf"^{re.escape(c.HDF5_DEMO_PREFIX)}(\d+)$")
 _FIELDS = ("rgb", "depth", "segmentation", "intrinsics", "extrinsics")
 #: Steps :meth:`DemoReader.iter_observations` reads per call (one read per dataset).
@@ -79,10 +88,24 @@ _DTYPES: dict[str, np.dtype[Any]] = {
     "extrinsics": np.dtype(np.float64),
 }
 _PER_STEP_CHUNKED = ("rgb", "depth", "segmentation")
+#: Suffixes of the per-camera ``obs`` keys, by field.
+_SUFFIXES = {
+    "rgb": c.OBS_RGB_SUFFIX,
+    "depth": c.OBS_DEPTH_SUFFIX,
+    "segmentation": c.OBS_SEGMENTATION_SUFFIX,
+    "intrinsics": c.OBS_INTRINSICS_SUFFIX,
+    "extrinsics": c.OBS_EXTRINSICS_SUFFIX,
+}
+#: Object format bounds of new files: HDF5 1.8's object headers carry checksums, so with
+#: fixed-length string attributes (a variable-length string lives in an unchecked global
+#: heap) a flipped byte in a demo's metadata is detected too.
+LIBVER = ("v108", "latest")
+#: The command that salvages the intact demos of a damaged file (:mod:`sir_pyg.data.repair`).
+REPAIR_COMMAND = "python -m sir_pyg.data.repair"
 
 
 class DemoFileError(KeyError, ValueError):
-    """A demo file that lacks a key or holds a malformed one.
+    """A demo file that lacks a key, holds a malformed one, or cannot be read.
 
     The message names the file, the demo and the key. Subclasses both :class:`KeyError`
     (missing keys) and :class:`ValueError` (malformed values).
@@ -91,6 +114,69 @@ class DemoFileError(KeyError, ValueError):
     def __str__(self) -> str:
         # KeyError.__str__ would repr() the message (adding quotes); show it as written.
         return str(self.args[0]) if self.args else ""
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def open_hdf5(path: str, mode: str, libver: Any = None) -> h5py.File:
+    """``h5py.File(path, mode)`` with an error that names the file and the repair command.
+
+    Raises:
+        DemoFileError: ``path`` is a directory, or not an HDF5 file (empty, truncated,
+            damaged superblock, another format).
+    """
+    if os.path.isdir(path):
+        raise DemoFileError(f"{path}: is a directory, not a demo file")
+    try:
+        return h5py.File(path, mode, libver=libver)
+    except OSError as err:
+        if mode != "r" and not os.path.exists(path):
+            raise  # e.g. a missing parent directory: h5py's message names the path
+        raise DemoFileError(
+            f"{path}: cannot be opened as an HDF5 demo file ({_first_line(err)}); if it was "
+            f"damaged, `{REPAIR_COMMAND} {path} <new file>` salvages its intact demos"
+        ) from err
+
+
+def _h5_errors(method: _M) -> _M:
+    """Turn HDF5's errors inside a per-demo reader method (a corrupt object header, a
+    metadata checksum mismatch) into a :class:`DemoFileError` naming the file and demo."""
+
+    @functools.wraps(method)
+    def wrapper(self: DemoReader, demo: str, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(self, demo, *args, **kwargs)
+        except DemoFileError:
+            raise
+        except (OSError, RuntimeError, KeyError) as err:
+            raise DemoFileError(
+                f"{self.path}: {demo}: its HDF5 metadata cannot be read ({_first_line(err)}); "
+                f"`{REPAIR_COMMAND}` salvages the intact demos"
+            ) from err
+
+    return cast(_M, wrapper)
+
+
+def _read_dataset(path: str, demo: str, key: str, ds: h5py.Dataset, rows: Any = ()) -> np.ndarray:
+    """``ds[rows]`` with HDF5's read errors (checksum mismatch, corrupt compressed chunk)
+    turned into a :class:`DemoFileError` that names the file, demo, key and rows."""
+    try:
+        return np.asarray(ds[rows])
+    except (OSError, RuntimeError) as err:
+        at = "" if rows == () else f" (rows {_rows_text(rows)})"
+        raise DemoFileError(
+            f"{path}: {demo} '{key}'{at} cannot be read: {_first_line(err)} (a corrupt "
+            f"chunk or a checksum mismatch; `{REPAIR_COMMAND}` salvages the intact demos)"
+        ) from err
+
+
+def _rows_text(rows: Any) -> str:
+    if isinstance(rows, slice):
+        return f"{rows.start}..{rows.stop - 1}"
+    return str(rows)
 
 
 @dataclass(frozen=True)
@@ -180,7 +266,7 @@ class DemoWriter:
                 env_json = json.dumps(env_args, sort_keys=True)
             except (TypeError, ValueError) as err:
                 raise ValueError(f"{self.path}: env_args is not JSON-serialisable: {err}") from err
-        self._file: h5py.File | None = h5py.File(self.path, "a")
+        self._file: h5py.File | None = open_hdf5(self.path, "a", libver=LIBVER)
         try:
             data = self._file.require_group(c.HDF5_DATA)
             if env_json is not None:
@@ -210,7 +296,7 @@ class DemoWriter:
                     "to another file"
                 )
         else:
-            data.attrs[ATTR_ENV_ARGS] = env_json
+            data.attrs[ATTR_ENV_ARGS] = np.bytes_(env_json)
 
     @staticmethod
     def _update_total(data: h5py.Group) -> None:
@@ -292,7 +378,7 @@ class DemoWriter:
         group = data.create_group(tmp)
         try:
             self._write_demo(group, obs_list, act, sta)
-            group.attrs[c.HDF5_EP_META] = meta_json
+            group.attrs[c.HDF5_EP_META] = np.bytes_(meta_json)
             group.attrs[ATTR_NUM_SAMPLES] = T
             data.move(tmp, key)
         except BaseException:
@@ -319,6 +405,7 @@ class DemoWriter:
                 )
             meta.update(extra_meta)
         try:
+            # ASCII (json's default): stored as a fixed-length, checksummed attribute.
             return json.dumps(meta)
         except (TypeError, ValueError) as err:
             raise ValueError(
@@ -333,9 +420,9 @@ class DemoWriter:
         states: np.ndarray | None,
     ) -> None:
         T = len(steps)
-        group.create_dataset(c.HDF5_ACTIONS, data=actions)
+        group.create_dataset(c.HDF5_ACTIONS, data=actions, fletcher32=True)
         if states is not None:
-            group.create_dataset(c.HDF5_STATES, data=states)
+            group.create_dataset(c.HDF5_STATES, data=states, fletcher32=True)
         obs_group = group.create_group(c.HDF5_OBS, track_order=True)
         first = steps[0]
         for cam, frame in first.cameras.items():
@@ -349,12 +436,17 @@ class DemoWriter:
                         dtype=_DTYPES[name],
                         chunks=(1, *shape),
                         compression=self.compression,
+                        fletcher32=True,
                     )
                 else:
-                    obs_group.create_dataset(keys[name], shape=(T, *shape), dtype=_DTYPES[name])
+                    obs_group.create_dataset(
+                        keys[name], shape=(T, *shape), dtype=_DTYPES[name], fletcher32=True
+                    )
         if first.proprio is not None:
             p = np.asarray(first.proprio)
-            obs_group.create_dataset(c.OBS_PROPRIO, shape=(T, *p.shape), dtype=p.dtype)
+            obs_group.create_dataset(
+                c.OBS_PROPRIO, shape=(T, *p.shape), dtype=p.dtype, fletcher32=True
+            )
         for t, obs in enumerate(steps):
             _write_step(obs_group, t, obs)
 
@@ -469,13 +561,23 @@ class DemoReader:
         self.path = os.fspath(path)
         if not os.path.exists(self.path):
             raise FileNotFoundError(f"{self.path}: no such demo file")
-        self._file: h5py.File | None = h5py.File(self.path, "r")
-        if c.HDF5_DATA not in self._file:
+        self._file: h5py.File | None = open_hdf5(self.path, "r")
+        try:
+            if c.HDF5_DATA not in self._file:
+                raise DemoFileError(f"{self.path}: no '{c.HDF5_DATA}' group (not a demo file)")
+            self._demo_keys = _sorted_demo_keys(self._file[c.HDF5_DATA])
+        except (OSError, RuntimeError, KeyError) as err:
             self._file.close()
             self._file = None
-            raise DemoFileError(f"{self.path}: no '{c.HDF5_DATA}' group (not a demo file)")
-        self._demo_keys = _sorted_demo_keys(self._file[c.HDF5_DATA])
+            if isinstance(err, DemoFileError):
+                raise
+            raise DemoFileError(
+                f"{self.path}: the '{c.HDF5_DATA}' group cannot be read ({_first_line(err)}); "
+                f"`{REPAIR_COMMAND}` salvages the intact demos"
+            ) from err
         self._meta: dict[str, EpisodeMeta] = {}  # parsed ep_meta per demo (file is read-only)
+        self._steps: dict[str, int] = {}  # checked step count per demo
+        self._env_args: tuple[dict[str, Any] | None] | None = None
 
     # -- file level --
 
@@ -506,8 +608,11 @@ class DemoReader:
         Raises:
             DemoFileError: ``env_args`` is not a JSON object.
         """
+        if self._env_args is not None:
+            return self._env_args[0]
         attrs = self._data.attrs
         if ATTR_ENV_ARGS not in attrs:
+            self._env_args = (None,)
             return None
         raw = _attr_str(attrs[ATTR_ENV_ARGS])
         try:
@@ -520,6 +625,7 @@ class DemoReader:
             raise DemoFileError(
                 f"{self.path}: '{c.HDF5_DATA}' attribute 'env_args' must be a JSON object"
             )
+        self._env_args = (value,)
         return value
 
     # -- demo level --
@@ -543,6 +649,7 @@ class DemoReader:
             raise DemoFileError(f"{self.path}: {demo} '{key}' is not a dataset")
         return ds
 
+    @_h5_errors
     def dataset_shape(self, demo: str, key: str) -> tuple[int, ...] | None:
         """Shape of ``demo``'s dataset ``key`` (e.g. ``"obs/robot0_proprio"``), ``None`` if
         absent."""
@@ -550,30 +657,90 @@ class DemoReader:
         ds = group.get(key)
         return tuple(int(n) for n in ds.shape) if isinstance(ds, h5py.Dataset) else None
 
+    @_h5_errors
     def num_steps(self, demo: str) -> int:
-        """Number of steps ``T`` (length of ``actions``).
+        """Number of steps ``T``, checked once per demo: ``actions`` must be a ``[T, Da]``
+        float dataset, ``T`` must equal the demo's ``num_samples`` attribute (when present),
+        and every per-step dataset (``states``, ``obs/*``) must have ``T`` rows.
 
         Raises:
-            DemoFileError: no such demo, or it has no ``actions``.
+            DemoFileError: no such demo, no ``actions``, or a dataset of another length,
+                dtype or rank (the message names the key, both lengths or the dtype).
         """
-        return int(self._dataset(demo, c.HDF5_ACTIONS).shape[0])
+        cached = self._steps.get(demo)
+        if cached is None:
+            cached = self._steps[demo] = self._check_lengths(demo)
+        return cached
 
+    def _check_lengths(self, demo: str) -> int:
+        where = f"{self.path}: {demo}"
+        group = self._group(demo)
+        actions = self._dataset(demo, c.HDF5_ACTIONS)
+        if actions.ndim != 2 or actions.dtype.kind != "f":
+            raise DemoFileError(
+                f"{where} '{c.HDF5_ACTIONS}' must be a [T, Da] float dataset, got "
+                f"{actions.dtype} of shape {tuple(actions.shape)}"
+            )
+        T = int(actions.shape[0])
+        if ATTR_NUM_SAMPLES in group.attrs:
+            try:
+                n = int(group.attrs[ATTR_NUM_SAMPLES])
+            except (TypeError, ValueError):
+                raise DemoFileError(
+                    f"{where} attribute '{ATTR_NUM_SAMPLES}' is not an integer: "
+                    f"{group.attrs[ATTR_NUM_SAMPLES]!r}"
+                ) from None
+            if n != T:
+                raise DemoFileError(
+                    f"{where} '{c.HDF5_ACTIONS}' has {T} rows but the demo has {n} steps "
+                    f"('{ATTR_NUM_SAMPLES}')"
+                )
+        per_step = [(c.HDF5_STATES, group.get(c.HDF5_STATES))]
+        obs = group.get(c.HDF5_OBS)
+        if isinstance(obs, h5py.Group):
+            per_step += [(f"{c.HDF5_OBS}/{k}", obs.get(k)) for k in obs]
+        for key, ds in per_step:
+            if isinstance(ds, h5py.Dataset) and (ds.ndim == 0 or ds.shape[0] != T):
+                rows = "no rows (a scalar)" if ds.ndim == 0 else f"{ds.shape[0]} rows"
+                raise DemoFileError(f"{where} '{key}' has {rows} but the demo has {T} steps")
+        return T
+
+    @_h5_errors
     def actions(self, demo: str) -> np.ndarray:
-        """``[T, Da]`` actions as stored (float32 in files written here).
+        """``[T, Da]`` actions as stored (float32 in files written here), checked finite.
 
         Raises:
-            DemoFileError: no such demo, or it has no ``actions``.
+            DemoFileError: no such demo, no ``actions``, a length, dtype or rank other
+                than :meth:`num_steps` checks, a non-finite value (its row and column),
+                or an unreadable chunk.
         """
-        return np.asarray(self._dataset(demo, c.HDF5_ACTIONS)[()])
+        return self._finite(demo, c.HDF5_ACTIONS)
 
+    @_h5_errors
     def states(self, demo: str) -> np.ndarray:
-        """``[T, S]`` simulator states as stored (float64).
+        """``[T, S]`` simulator states as stored (float64), checked finite.
 
         Raises:
-            DemoFileError: no such demo, or it has no ``states``.
+            DemoFileError: no such demo, no ``states``, a length other than ``T``, a
+                non-finite value, or an unreadable chunk.
         """
-        return np.asarray(self._dataset(demo, c.HDF5_STATES)[()])
+        return self._finite(demo, c.HDF5_STATES)
 
+    def _finite(self, demo: str, key: str) -> np.ndarray:
+        self.num_steps(demo)
+        ds = self._dataset(demo, key)
+        if ds.dtype.kind not in "fiu":
+            raise DemoFileError(f"{self.path}: {demo} '{key}' must be numeric, got {ds.dtype}")
+        arr = _read_dataset(self.path, demo, key, ds)
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            row, col = np.argwhere(~np.isfinite(arr.reshape(len(arr), -1)))[0]
+            raise DemoFileError(
+                f"{self.path}: {demo} '{key}' has {int((~np.isfinite(arr)).sum())} non-finite "
+                f"value(s), first at row {row}, column {col}: {arr.reshape(len(arr), -1)[row, col]}"
+            )
+        return arr
+
+    @_h5_errors
     def episode_meta(self, demo: str) -> EpisodeMeta:
         """Parse the demo's ``ep_meta`` attribute.
 
@@ -633,6 +800,7 @@ class DemoReader:
         self._meta[demo] = meta
         return meta
 
+    @_h5_errors
     def cameras(self, demo: str) -> tuple[str, ...]:
         """Camera names, from the ``obs/<camera>_image`` keys, in stored order.
 
@@ -641,7 +809,26 @@ class DemoReader:
         """
         obs = self._obs_group(demo)
         suffix = c.OBS_RGB_SUFFIX
-        return tuple(k[: -len(suffix)] for k in obs if k.endswith(suffix) and len(k) > len(suffix))
+        cams = tuple(k[: -len(suffix)] for k in obs if k.endswith(suffix) and len(k) > len(suffix))
+        # A camera whose other keys (or the file's env_args) say it exists must not vanish
+        # from the demo because its image dataset was lost.
+        named: list[str] = []
+        for key in obs:
+            for name, suf in _SUFFIXES.items():
+                if name != "rgb" and key.endswith(suf) and len(key) > len(suf):
+                    named.append(key[: -len(suf)])
+        env = self.env_args
+        listed = env.get("cameras") if isinstance(env, dict) else None
+        if isinstance(listed, list):
+            named += [cam for cam in listed if isinstance(cam, str)]
+        lost = sorted(set(named) - set(cams))
+        if lost:
+            keys = [f"{c.HDF5_OBS}/{cam}{suffix}" for cam in lost]
+            raise DemoFileError(
+                f"{self.path}: {demo} has no {keys[0] if len(keys) == 1 else keys} although "
+                f"its other keys or the file's env_args name camera(s) {lost}"
+            )
+        return cams
 
     def _obs_group(self, demo: str) -> h5py.Group:
         group = self._group(demo)
@@ -649,6 +836,7 @@ class DemoReader:
             raise DemoFileError(f"{self.path}: {demo} has no '{c.HDF5_OBS}'")
         return group[c.HDF5_OBS]
 
+    @_h5_errors
     def missing_scene_graph_keys(self, demo: str) -> tuple[str, ...]:
         """Keys :meth:`observation` needs that the demo lacks.
 
@@ -695,6 +883,7 @@ class DemoReader:
         """
         return not self.missing_scene_graph_keys(demo)
 
+    @_h5_errors
     def observation(
         self,
         demo: str,
@@ -725,6 +914,7 @@ class DemoReader:
         cams = self._check_readable(demo, meta, cameras)
         return self._read_step(demo, self._step_index(demo, t), cams, meta, validate)
 
+    @_h5_errors
     def observations(
         self,
         demo: str,
@@ -855,6 +1045,7 @@ class DemoReader:
     ) -> Observation:
         return self._read_steps(demo, [t], cams, meta, validate)[0]
 
+    @_h5_errors
     def _read_steps(
         self,
         demo: str,
@@ -877,9 +1068,10 @@ class DemoReader:
 
         def read(key: str) -> list[np.ndarray]:
             ds = obs[key]
+            name = f"{c.HDF5_OBS}/{key}"
             if rows is None:
-                return [np.asarray(ds[t]) for t in ts]
-            return list(np.asarray(ds[rows]))  # views of one array, one per step
+                return [_read_dataset(self.path, demo, name, ds, t) for t in ts]
+            return list(_read_dataset(self.path, demo, name, ds, rows))  # views, one per step
 
         fields = {cam: {name: read(camera_keys(cam)[name]) for name in _FIELDS} for cam in cams}
         proprio = read(c.OBS_PROPRIO) if c.OBS_PROPRIO in obs else None

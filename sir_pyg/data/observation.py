@@ -150,13 +150,14 @@ def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid
     if depth.dtype != np.float32:
         _fail(where, f"`depth` must be float32 metres, got {depth.dtype}")
     if not allow_invalid:
-        bad = ~np.isfinite(depth) | (depth <= 0)
+        # NaN and inf fail both comparisons, so this one test covers non-finite depth too.
+        bad = ~((depth > 0) & (depth <= c.MAX_DEPTH_M))
         if bad.any():
             v, u = np.argwhere(bad)[0]
             _fail(
                 where,
-                f"`depth` has {int(bad.sum())} invalid pixel(s) (<= 0 or non-finite), "
-                f"first at (row {v}, col {u}) = {depth[v, u]}",
+                f"`depth` has {int(bad.sum())} invalid pixel(s) (<= 0, > {c.MAX_DEPTH_M:g} m "
+                f"or non-finite), first at (row {v}, col {u}) = {depth[v, u]}",
             )
     if not isinstance(seg, np.ndarray) or seg.shape != hw:
         _fail(

@@ -177,7 +177,9 @@ def test_round_trip_bit_for_bit(tmp_path: Path, compression: str | None) -> None
         assert int(data.attrs["total"]) == sum(T for _, T, _ in DEMOS)
         for key, (_, T, _) in zip(keys, DEMOS):
             assert int(data[key].attrs["num_samples"]) == T
-            assert isinstance(data[key].attrs[c.HDF5_EP_META], str)
+            # Fixed-length (checksummed) bytes that robomimic's json.loads reads as is.
+            raw = data[key].attrs[c.HDF5_EP_META]
+            assert isinstance(raw, bytes) and json.loads(raw)["lang"]
         assert not [k for k in data if k.startswith("_tmp_")]
 
 
