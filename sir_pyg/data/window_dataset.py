@@ -7,6 +7,7 @@ import hashlib
 import multiprocessing
 import os
 import pickle
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -24,8 +25,8 @@ from torch_geometric.transforms import Compose
 from tqdm.auto import tqdm
 
 from sir_pyg import constants as c
-from sir_pyg.data.hdf5 import DemoReader
-from sir_pyg.data.observation import Observation
+from sir_pyg.data.hdf5 import DemoFileError, DemoReader
+from sir_pyg.data.observation import Observation, ObservationError
 from sir_pyg.data.scene_graph import set_fields
 from sir_pyg.data.scene_graph_config import SceneGraphConfig, source_fingerprint
 from sir_pyg.data.transforms import apply_many
@@ -152,7 +153,9 @@ class _DemoJob:
                 try:
                     transform(frame)
                 except ValueError as err:
-                    raise ValueError(f"{self.path} {demo} step {t}: {err}") from err
+                    # the same kind of error, so a bad frame stays a bad demo (skip_bad_demos)
+                    kind = ObservationError if isinstance(err, ObservationError) else ValueError
+                    raise kind(f"{self.path} {demo} step {t}: {err}") from err
             raise
 
 
@@ -212,6 +215,11 @@ def _samples_from_worker(payload: bytes) -> list[tuple[int, dict[str, Data]]]:
     ]
 
 
+def _demo_order(key: str) -> tuple[int, str]:
+    digits = key.rsplit("_", 1)[-1]
+    return (int(digits) if digits.isdigit() else -1, key)
+
+
 class DemoWindowDataset(Dataset):
     """Scene-graph training windows of a demo HDF5 file, processed once and cached.
 
@@ -246,6 +254,10 @@ class DemoWindowDataset(Dataset):
             workers, a script that builds with workers needs the
             ``if __name__ == "__main__":`` guard (the ``lightning`` command has it).
             (default: ``0``)
+        skip_bad_demos: leave out demos that cannot be read or break the observation
+            contract (damaged chunks, wrong lengths, non-finite actions), listing them in
+            one warning and in :attr:`skipped_demos`; otherwise the first such demo stops
+            the build with its error (naming file, demo and key). (default: ``False``)
     """
 
     def __init__(
@@ -259,6 +271,7 @@ class DemoWindowDataset(Dataset):
         progress: bool = True,
         frames_per_batch: int = 32,
         build_workers: int = 0,
+        skip_bad_demos: bool = False,
     ) -> None:
         if chunk < 1 or stride < 1:
             raise ValueError(f"`chunk` and `stride` must be >= 1, got {chunk} and {stride}")
@@ -273,6 +286,7 @@ class DemoWindowDataset(Dataset):
         self.chunk = chunk
         self.stride = stride
         self.frames_per_batch = max(1, frames_per_batch)
+        self.skip_bad_demos = bool(skip_bad_demos)
         self.cache_dir = Path(cache_dir) if cache_dir else self.path.with_suffix(".cache")
         self.cache_file = self.cache_dir / f"{self.path.stem}-windows-{self._key()}.pt"
         with no_full_gc():  # tens of thousands of small objects made and dropped
@@ -296,6 +310,8 @@ class DemoWindowDataset(Dataset):
             f"chunk={self.chunk}",
             f"stride={self.stride}",
         ]
+        if self.skip_bad_demos:  # a cache without the bad demos is not the full file's
+            parts.append("skip_bad_demos")
         return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
 
     def _process(self, progress: bool) -> dict[str, Any]:
@@ -303,20 +319,40 @@ class DemoWindowDataset(Dataset):
         graphs: dict[str, list[Data]] = {}
         demo_of: list[int] = []
         steps: list[int] = []
+        skipped: dict[str, str] = {}
         with DemoReader(self.path) as reader:
-            demos = list(reader.demo_keys)
-            if not demos:
+            if not reader.demo_keys:
                 raise ValueError(f"{self.path}: the file has no demo")
-            metas = [reader.episode_meta(d) for d in demos]
-            lengths = [len(range(0, reader.num_steps(d), self.stride)) for d in demos]
+            demos, metas, lengths = [], [], []
+            for d in reader.demo_keys:
+                try:
+                    meta, T = reader.episode_meta(d), reader.num_steps(d)
+                    reader.actions(d)  # dtype, shape and finiteness, before any graph work
+                except (DemoFileError, ObservationError) as err:
+                    if not self.skip_bad_demos:
+                        raise
+                    skipped[d] = str(err)
+                    continue
+                demos.append(d)
+                metas.append(meta)
+                lengths.append(len(range(0, T, self.stride)))
         cache = EmbeddingCache(self.text_encoder)
         cache.add(m.instruction for m in metas)
         goals = [cache[m.instruction].view(1, -1).float() for m in metas]
         bar = tqdm(total=sum(lengths), desc=f"scene graphs {self.path.name}", disable=not progress)
         try:
-            per_demo = self._build(demos, goals, lambda i: bar.update(lengths[i]))
+            built = self._build(demos, goals, lambda i: bar.update(lengths[i]))
         finally:
             bar.close()
+        for d, result in zip(demos, built):
+            if isinstance(result, BaseException):
+                skipped[d] = str(result)
+        keep = [i for i, b in enumerate(built) if not isinstance(b, BaseException)]
+        if not keep:
+            raise ValueError(f"{self.path}: every demo was skipped as bad: {skipped}")
+        demos = [demos[i] for i in keep]
+        metas = [metas[i] for i in keep]
+        per_demo = [cast("list[tuple[int, dict[str, Data]]]", built[i]) for i in keep]
         for i, samples in enumerate(per_demo):
             for t, views in samples:
                 for cam, g in views.items():
@@ -337,24 +373,31 @@ class DemoWindowDataset(Dataset):
             "demo_of_sample": torch.tensor(demo_of, dtype=torch.long),
             "step": torch.tensor(steps, dtype=torch.long),
             "storage": storage,
+            "skipped": {d: skipped[d] for d in sorted(skipped, key=_demo_order)},
         }
 
     def _build(
         self, demos: list[str], goals: list[Tensor], done: Callable[[int], None]
-    ) -> list[list[tuple[int, dict[str, Data]]]]:
+    ) -> list[list[tuple[int, dict[str, Data]]] | BaseException]:
         """Every demo's samples, in demo order, here or in :attr:`build_workers` processes
-        (one demo per job; ``done(i)`` after demo ``i``)."""
+        (one demo per job; ``done(i)`` after demo ``i``). With :attr:`skip_bad_demos`, a
+        bad demo's entry is its error instead."""
         job = _DemoJob(self.path, self.config, self.chunk, self.stride, self.frames_per_batch)
+        bad_demo = (DemoFileError, ObservationError) if self.skip_bad_demos else ()
         if self.build_workers == 0:
             transform = self.config.build_transform()
-            out = []
+            out: list[list[tuple[int, dict[str, Data]]] | BaseException] = []
             with DemoReader(self.path) as reader:
                 for i, (demo, goal) in enumerate(zip(demos, goals)):
-                    out.append(job.run(reader, transform, demo, goal))
+                    try:
+                        out.append(job.run(reader, transform, demo, goal))
+                    except bad_demo as err:
+                        out.append(err)
                     done(i)
             return out
         threads = max(1, torch.get_num_threads() // self.build_workers)
-        results: list[list[tuple[int, dict[str, Data]]] | None] = [None] * len(demos)
+        results: list[list[tuple[int, dict[str, Data]]] | BaseException | None]
+        results = [None] * len(demos)
         # Spawned, not forked: this process may hold OpenMP threads and a GL context.
         with ProcessPoolExecutor(
             self.build_workers,
@@ -372,6 +415,8 @@ class DemoWindowDataset(Dataset):
                     i = futures[fut]
                     try:
                         results[i] = _samples_from_worker(fut.result())
+                    except bad_demo as err:
+                        results[i] = err
                     except BrokenProcessPool as err:
                         raise RuntimeError(
                             f"{self.path}: a scene-graph build worker died while processing "
@@ -382,7 +427,7 @@ class DemoWindowDataset(Dataset):
                 for fut in futures:
                     fut.cancel()
                 raise
-        return cast("list[list[tuple[int, dict[str, Data]]]]", results)
+        return cast("list[list[tuple[int, dict[str, Data]]] | BaseException]", results)
 
     def _load(self, payload: dict[str, Any]) -> None:
         if payload.get("version") != CACHE_VERSION:
@@ -394,6 +439,16 @@ class DemoWindowDataset(Dataset):
         self.tasks: list[str] = list(payload["tasks"])
         self.demo_of_sample: Tensor = payload["demo_of_sample"]
         self.steps: Tensor = payload["step"]
+        #: demo → why it was left out (``skip_bad_demos``); empty when none was.
+        self.skipped_demos: dict[str, str] = dict(payload.get("skipped", {}))
+        if self.skipped_demos:
+            shown = "; ".join(f"{d}: {why}" for d, why in self.skipped_demos.items())
+            warnings.warn(
+                f"{self.path}: {len(self.skipped_demos)} bad demo(s) left out "
+                f"(skip_bad_demos): {shown}",
+                UserWarning,
+                stacklevel=3,
+            )
         self._storage = {
             cam: (Data.from_dict(s["data"]), s["slices"]) for cam, s in payload["storage"].items()
         }

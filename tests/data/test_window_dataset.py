@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -243,6 +244,36 @@ def test_bad_frame_names_file_demo_and_step(tmp_path: Path, workers: int) -> Non
     with pytest.raises(ValueError, match=where):
         make(path, build_workers=workers)
     assert not list(path.with_suffix(".cache").glob("*.pt"))
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_skip_bad_demos_leaves_them_out_and_lists_them(tmp_path: Path, workers: int) -> None:
+    path = tmp_path / "demos.hdf5"
+    with DemoWriter(path) as writer:
+        for demo in range(4):
+            steps = [synthetic_observation(seed=demo, num_objects=3, size=48) for _ in range(4)]
+            if demo == 1:  # nothing visible at step 3: the transform refuses the frame
+                for frame in steps[3].cameras.values():
+                    frame.segmentation[:] = 0
+            writer.append_demo(steps, np.full((4, 4), demo, np.float32))
+    with h5py.File(path, "r+") as f:  # demo_3's actions damaged after writing
+        f["data/demo_3/actions"][2, 1] = np.nan
+    with pytest.raises(ValueError, match=rf"{path}: demo_3 'actions' has 1 non-finite"):
+        make(path, build_workers=workers)  # without the flag the first bad demo stops it
+    with pytest.warns(UserWarning, match=r"2 bad demo\(s\) left out \(skip_bad_demos\)"):
+        ds = make(path, build_workers=workers, skip_bad_demos=True)
+    assert ds.demos == ["demo_0", "demo_2"] and len(ds) == 8
+    assert list(ds.skipped_demos) == ["demo_1", "demo_3"]
+    assert "no instance is visible" in ds.skipped_demos["demo_1"]
+    assert "non-finite" in ds.skipped_demos["demo_3"]
+    # the kept demos' samples carry their own actions
+    for i in range(len(ds)):
+        demo = int(ds.demos[int(ds.demo_of_sample[i])].rsplit("_", 1)[1])
+        assert (ds[i]["left"].action == demo).all()
+    # the cache is reloaded with its list; a build without the flag has its own key
+    with pytest.warns(UserWarning, match="2 bad demo"):
+        again = make(path, skip_bad_demos=True)
+    assert again.cache_file == ds.cache_file and again.skipped_demos == ds.skipped_demos
 
 
 def test_bad_build_workers(demo_file: Path) -> None:
