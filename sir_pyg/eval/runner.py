@@ -12,7 +12,12 @@ plans again. Rendering happens once per plan and never between plans.
 Every finished episode is appended to a JSONL file as one flushed and fsynced line (keys:
 the ``REC_*`` constants of :mod:`sir_pyg.constants`), so a killed run loses no finished
 episode; re-running with the same ``out`` skips the episodes already there and drops a
-truncated last line (with a warning). Failures end an episode and are recorded in
+truncated last line (with a warning). A valid file is what ``sir-explain`` reads
+(:func:`sir_pyg.explain.records.scan_jsonl` decides for both): a record that would break
+that is refused before it is written, and any other bad line (bytes that are not UTF-8,
+invalid JSON, a bad value, a repeated episode) stops a resume naming the file and line,
+unless ``drop_invalid_lines=True`` moves such lines to ``<out>.rejected`` and runs their
+episodes again. Failures end an episode and are recorded in
 ``failure``: ``"nan_action"`` (NaN/inf in a chunk), ``"mujoco_instability: <msg>"`` (MuJoCo
 raised, or flagged a bad qpos/qvel/qacc), ``"exception: <type>: <msg>"`` (the agent or the
 environment raised), ``"worker_crash: <msg>"`` (the worker process died twice on the
@@ -34,6 +39,7 @@ import multiprocessing.connection as mpc
 import os
 import pickle
 import re
+import shutil
 import signal
 import sys
 import time
@@ -80,6 +86,7 @@ from sir_pyg.processes import no_full_gc
 if TYPE_CHECKING:
     from sir_pyg.data.observation import Observation
     from sir_pyg.envs.make_env import TabletopTask
+    from sir_pyg.explain.records import EpisodeKey, JsonlScan
     from sir_pyg.policies.base import RolloutAgent
 
 #: Episode horizon (control steps) per task family; see the module docstring.
@@ -640,68 +647,127 @@ def _run_local(
 # --- results ----------------------------------------------------------------------------------
 
 
-def _check_record(rec: Any, where: str) -> dict[str, Any]:
-    if not isinstance(rec, dict):
-        raise ValueError(f"{where}: a rollout record must be a JSON object, got {type(rec)}")
-    missing = [k for k in RECORD_KEYS if k not in rec]
-    if missing:
-        raise ValueError(f"{where}: rollout record lacks key(s) {missing}")
-    return rec
+# The record schema and the one definition of a valid file live in sir_pyg.explain.records
+# (sir-explain reads these files). It is imported where used, not at module level: spawned
+# workers import this module, and the sir_pyg.explain package pulls in matplotlib (~0.6 s).
+
+
+def rejected_path(path: str | os.PathLike[str]) -> Path:
+    """Where ``drop_invalid_lines`` moves a results file's invalid lines: ``<file>.rejected``."""
+    p = Path(path)
+    return p.with_name(p.name + ".rejected")
+
+
+def _scan(path: Path) -> JsonlScan:
+    from sir_pyg.explain.records import scan_jsonl
+
+    return scan_jsonl(path)
+
+
+def _scan_keys(scan: JsonlScan) -> set[EpisodeKey]:
+    from sir_pyg.explain.records import episode_key
+
+    return {episode_key(ln.record) for ln in scan.valid if ln.record is not None}
 
 
 def read_jsonl(path: str | os.PathLike[str]) -> tuple[list[dict[str, Any]], int]:
     """The records of a results file and the byte length of its valid part.
 
-    A last line that is not valid JSON (a run killed mid-write) is dropped with a
-    :class:`UserWarning`; repeated episode ids keep their first record (warning too).
+    Valid means what ``sir-explain`` accepts (:func:`sir_pyg.explain.records.scan_jsonl`).
+    An unterminated last line that is not valid JSON (a run killed mid-write) is dropped
+    with a :class:`UserWarning` and not counted in the valid part.
 
     Raises:
-        ValueError: a bad line other than the last, or a record lacking keys (names the
-            file and line).
+        sir_pyg.explain.records.RecordError: (a ``ValueError``) the file cannot be read, or
+            a bad line other than an interrupted last one: bytes that are not UTF-8 (with
+            their byte offset), invalid JSON, a missing or ill-typed key, an episode that
+            occurs twice (both lines named); the message names the file and line.
     """
-    p = Path(path)
-    data = p.read_bytes()
-    records: list[dict[str, Any]] = []
-    seen: set[str] = set()
-    valid_end = 0
-    lines = data.split(b"\n")
-    last_line = max((i for i, raw in enumerate(lines) if raw.strip()), default=-1)
-    pos = 0
-    for i, raw in enumerate(lines):
-        end = pos + len(raw) + (1 if i < len(lines) - 1 else 0)
-        last = i == last_line
-        if raw.strip():
-            try:
-                rec = json.loads(raw)
-            except (json.JSONDecodeError, UnicodeDecodeError) as err:
-                if last:
-                    warnings.warn(
-                        f"{p}: dropping a truncated last line {i + 1} ({len(raw)} bytes): {err}",
-                        stacklevel=2,
-                    )
-                    break
-                raise ValueError(f"{p}:{i + 1}: not a JSON line: {err}") from err
-            _check_record(rec, f"{p}:{i + 1}")
-            if rec[REC_EPISODE_ID] in seen:
-                warnings.warn(
-                    f"{p}:{i + 1}: repeated episode_id {rec[REC_EPISODE_ID]!r}; keeping the first",
-                    stacklevel=2,
-                )
-            else:
-                seen.add(rec[REC_EPISODE_ID])
-                records.append(rec)
-        valid_end = end
-        pos = end
-    return records, valid_end
+    scan = _scan(Path(path))
+    scan.raise_invalid()
+    scan.warn_interrupted(stacklevel=2)
+    return [dict(ln.obj) for ln in scan.valid if ln.obj is not None], scan.valid_end
+
+
+def _drop_invalid(scan: JsonlScan) -> int:
+    """Append the invalid lines to ``<file>.rejected``, then rewrite the file without them.
+
+    The side file is fsynced before the results file is replaced, so a kill in between
+    leaves the lines in both places (a later drop appends them again), never in neither.
+    The new file is written next to the old one and moved over it with ``os.replace``, so
+    the results file is always either the old or the new one, never a half-written one.
+    Returns the new file's size.
+    """
+    path = scan.path
+    bad = scan.invalid
+    side = rejected_path(path)
+    with open(side, "ab") as f:
+        for ln in bad:
+            f.write(ln.raw + b"\n")
+        f.flush()
+        os.fsync(f.fileno())
+    keep = b"".join(ln.raw + b"\n" for ln in scan.valid)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(keep)
+            f.flush()
+            os.fsync(f.fileno())
+        with contextlib.suppress(OSError):
+            shutil.copymode(path, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    with contextlib.suppress(OSError):  # make the rename itself durable (POSIX)
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    numbers = ", ".join(str(ln.number) for ln in bad)
+    warnings.warn(
+        f"{path}: moved {len(bad)} invalid line(s) (line {numbers}) to {side}; episodes "
+        f"left without a valid line run again. First: {bad[0].error}",
+        stacklevel=4,
+    )
+    return len(keep)
+
+
+def _read_for_append(
+    path: Path, drop_invalid_lines: bool, caller: str
+) -> tuple[list[dict[str, Any]], int, set[EpisodeKey]]:
+    """A results file about to be appended to: its records, the byte length to keep and
+    its episode keys; invalid lines raise, or with ``drop_invalid_lines`` are moved out."""
+    scan = _scan(path)
+    scan.warn_interrupted(stacklevel=3)
+    valid_end = scan.valid_end
+    if scan.invalid:
+        if not drop_invalid_lines:
+            scan.raise_invalid(
+                f"; {caller}(..., drop_invalid_lines=True) moves the invalid lines to "
+                f"{rejected_path(path)} and runs their episodes again"
+            )
+        valid_end = _drop_invalid(scan)
+    records = [dict(ln.obj) for ln in scan.valid if ln.obj is not None]
+    return records, valid_end, _scan_keys(scan)
 
 
 class _JsonlWriter:
-    """Appends records as flushed, fsynced lines; cuts a truncated tail off first."""
+    """Appends records as flushed, fsynced lines; cuts a truncated tail off first.
 
-    def __init__(self, path: Path, valid_end: int) -> None:
+    Every line is checked with the readers' validation before it is written, and an
+    episode already in the file (``keys``) is refused: the file stays one that
+    :func:`read_jsonl` and ``sir-explain`` accept.
+    """
+
+    def __init__(self, path: Path, valid_end: int, keys: set[EpisodeKey] | None = None) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         if path.exists() and path.stat().st_size > valid_end:
             os.truncate(path, valid_end)
+        self.path = path
+        self.keys: set[EpisodeKey] = set() if keys is None else set(keys)
         self._f = open(path, "ab")  # noqa: SIM115 - closed in close()
         if valid_end > 0:
             with open(path, "rb") as f:
@@ -709,35 +775,87 @@ class _JsonlWriter:
                 if f.read(1) != b"\n":
                     self._f.write(b"\n")
 
+    def encode(self, record: Any) -> tuple[bytes, EpisodeKey]:
+        """The record's line and episode key.
+
+        Raises:
+            RecordError: a record the readers would refuse (a missing key, an ill-typed or
+                non-finite value), named by its episode id.
+        """
+        from sir_pyg.explain.records import RecordError, episode_key, parse_record
+
+        ep = record.get(REC_EPISODE_ID) if isinstance(record, dict) else None
+        where = f"{self.path}: record of episode {ep!r} (not written)"
+        if not isinstance(record, dict):
+            raise RecordError(f"{where}: expected a dict, got {type(record).__name__}")
+        missing = [k for k in RECORD_KEYS if k not in record]
+        if missing:
+            raise RecordError(f"{where}: rollout record lacks key(s) {missing}")
+        try:
+            line = json.dumps({k: record[k] for k in RECORD_KEYS})
+        except (TypeError, ValueError) as err:
+            raise RecordError(f"{where}: not JSON-serializable: {err}") from err
+        # Parsed back from its JSON text: what a reader will see (NaN, for one, survives
+        # json.dumps but no reader accepts it).
+        return line.encode() + b"\n", episode_key(parse_record(json.loads(line), where=where))
+
     def write(self, record: dict[str, Any]) -> None:
-        line = json.dumps({k: record[k] for k in RECORD_KEYS}) + "\n"
-        self._f.write(line.encode())
+        line, key = self.encode(record)
+        self.write_line(line, key)
+
+    def write_line(self, line: bytes, key: EpisodeKey) -> None:
+        if key in self.keys:
+            from sir_pyg.explain.records import RecordError
+
+            raise RecordError(
+                f"{self.path}: episode {key[2]!r} of model {key[0]!r} (train seed {key[1]}) "
+                "is already in the file (not written again)"
+            )
+        self._f.write(line)
         self._f.flush()
         os.fsync(self._f.fileno())
+        self.keys.add(key)
 
     def close(self) -> None:
         self._f.close()
 
 
 def write_jsonl(
-    path: str | os.PathLike[str], records: Iterable[dict[str, Any]]
+    path: str | os.PathLike[str],
+    records: Iterable[dict[str, Any]],
+    drop_invalid_lines: bool = False,
 ) -> list[dict[str, Any]]:
-    """Append ``records`` to a results file, skipping episode ids already in it.
+    """Append ``records`` to a results file, skipping episodes already in it.
 
-    Used by the Lightning callback (rank 0 writes what all ranks ran). Returns the records
-    written.
+    Used by the Lightning callback (rank 0 writes what all ranks ran). An episode is its
+    (model, training seed, episode id), as for the readers.
+
+    Args:
+        path: the JSONL file (created if missing).
+        records: the records to append.
+        drop_invalid_lines: move invalid lines of the existing file to
+            ``<file>.rejected`` instead of raising (see :func:`run`). (default: ``False``)
+
+    Returns:
+        The records written.
+
+    Raises:
+        sir_pyg.explain.records.RecordError: an invalid existing line (see
+            :func:`read_jsonl`; without ``drop_invalid_lines``), or a record the readers
+            would refuse (nothing after it is written).
     """
     p = Path(path)
-    existing, valid_end = read_jsonl(p) if p.exists() else ([], 0)
-    done = {r[REC_EPISODE_ID] for r in existing}
-    writer = _JsonlWriter(p, valid_end)
+    existing_keys: set[EpisodeKey] = set()
+    valid_end = 0
+    if p.exists():
+        _, valid_end, existing_keys = _read_for_append(p, drop_invalid_lines, "write_jsonl")
+    writer = _JsonlWriter(p, valid_end, existing_keys)
     written = []
     try:
         for rec in records:
-            _check_record(rec, "record")
-            if rec[REC_EPISODE_ID] not in done:
-                writer.write(rec)
-                done.add(rec[REC_EPISODE_ID])
+            line, key = writer.encode(rec)
+            if key not in writer.keys:
+                writer.write_line(line, key)
                 written.append(rec)
     finally:
         writer.close()
@@ -762,7 +880,8 @@ class RolloutResults:
 
         Raises:
             FileNotFoundError: no such file.
-            ValueError: a corrupt line (not the last) or a record lacking keys.
+            sir_pyg.explain.records.RecordError: (a ``ValueError``) an invalid line other
+                than an interrupted last one (see :func:`read_jsonl`).
         """
         p = Path(path)
         if not p.is_file():
@@ -930,6 +1049,7 @@ def run(
     train_seed: int | None = None,
     save_frames: bool = False,
     processes: bool | None = None,
+    drop_invalid_lines: bool = False,
 ) -> RolloutResults:
     """Evaluate an agent on ``episodes`` seeded episodes of each task and distractor count.
 
@@ -957,6 +1077,11 @@ def run(
             ``<out folder>/frames/`` (needs ``out``). (default: ``False``)
         processes: run episodes in worker processes even for ``workers=1`` (isolates this
             process from crashes). (default: ``workers > 1``)
+        drop_invalid_lines: on resume, move the lines of ``out`` that the readers refuse
+            (not UTF-8, invalid JSON, bad values, a repeated episode after its first line)
+            to ``<out>.rejected``, rewrite ``out`` without them (atomically: temp file,
+            then ``os.replace``) and run their episodes again; without it such a line
+            raises. (default: ``False``)
 
     Returns:
         :class:`RolloutResults` with every requested episode (the resumed ones included),
@@ -965,6 +1090,9 @@ def run(
     Raises:
         ValueError: an unknown task, bad seeds (>= 1_000_000, repeated, wrong count), bad
             distractor counts, horizons, workers, or ``save_frames`` without ``out``.
+        sir_pyg.explain.records.RecordError: (a ``ValueError``) ``out`` has an invalid line
+            (without ``drop_invalid_lines``; the message names the file, the line and the
+            flag), or an episode's record is one the readers would refuse.
         TypeError: ``agent_factory`` is not callable or not picklable (with workers).
         RuntimeError: a worker could not start the agent or the environment.
     """
@@ -993,9 +1121,10 @@ def run(
     order = {cfg.episode_id(j): i for i, j in enumerate(jobs)}
 
     existing: list[dict[str, Any]] = []
+    existing_keys: set[EpisodeKey] = set()
     valid_end = 0
     if path is not None and path.exists():
-        existing, valid_end = read_jsonl(path)
+        existing, valid_end, existing_keys = _read_for_append(path, drop_invalid_lines, "run")
     done = {r[REC_EPISODE_ID]: r for r in existing if r[REC_EPISODE_ID] in order}
     todo = [j for j in jobs if cfg.episode_id(j) not in done]
     results = dict(done)
@@ -1009,7 +1138,7 @@ def run(
                 f"agent_factory must be picklable to run in worker processes (spawn): {err}"
             ) from err
 
-    writer = _JsonlWriter(path, valid_end) if path is not None and todo else None
+    writer = _JsonlWriter(path, valid_end, existing_keys) if path is not None and todo else None
     bar = _progress(len(jobs), len(done), progress)
     wins = sum(bool(r[REC_SUCCESS]) for r in done.values())
     try:

@@ -16,9 +16,15 @@ One JSON object per line describes one evaluation episode (keys in
 unique within one view graph (a node is identified by its instance name). ``frame`` is a
 path relative to the JSONL file's directory.
 
-:func:`load_records` raises :class:`RecordError` naming the file, the line and the key of
-the first bad value. A last line without a trailing newline that is not valid JSON is an
-interrupted write (a killed runner): it is skipped with a warning instead.
+What a valid file is, is decided in one place, :func:`scan_jsonl`, which both
+:func:`load_records` (``sir-explain``) and the rollout runner (:mod:`sir_pyg.eval.runner`:
+``read_jsonl``, ``write_jsonl`` and resuming ``run``) use: every non-blank line is UTF-8
+JSON that :func:`parse_record` accepts, and no episode (model, training seed, episode id)
+occurs twice. A last line without a trailing newline that is not valid JSON (or not valid
+UTF-8) is an interrupted write (a killed runner): it is skipped with a warning. Every other
+bad line is a :class:`RecordError` naming the file, the line and the key of the first bad
+value (the byte offset for bytes that are not UTF-8, both line numbers for a repeated
+episode).
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from __future__ import annotations
 import json
 import math
 import warnings
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, MutableMapping, Sequence
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -35,15 +41,20 @@ from typing import Any, TypeAlias
 from sir_pyg import constants as c
 
 __all__ = [
+    "EpisodeKey",
     "EpisodeRecord",
+    "JsonlLine",
+    "JsonlScan",
     "PlanStep",
     "RecordError",
     "RecordsOrPaths",
     "ViewGraph",
     "as_records",
+    "episode_key",
     "iter_scene_graphs",
     "load_records",
     "parse_record",
+    "scan_jsonl",
 ]
 
 
@@ -325,33 +336,188 @@ def parse_record(
     )
 
 
-def _read_jsonl(path: Path) -> Iterator[EpisodeRecord]:
+#: What identifies an episode across files: (model, training seed, episode id).
+EpisodeKey: TypeAlias = "tuple[str, int | None, str]"
+
+
+def episode_key(record: EpisodeRecord) -> EpisodeKey:
+    """The (model, training seed, episode id) that may occur once among the records read."""
+    return (record.model, record.train_seed, record.episode_id)
+
+
+def _duplicate_error(record: EpisodeRecord, first: str) -> RecordError:
+    return _err(
+        record.source,
+        c.REC_EPISODE_ID,
+        f"episode {record.episode_id!r} of model {record.model!r} (train seed "
+        f"{record.train_seed}) already read at {first}",
+    )
+
+
+@dataclass(frozen=True)
+class JsonlLine:
+    """One non-blank line of a rollout JSONL file as :func:`scan_jsonl` judged it.
+
+    Attributes:
+        number: line number (1-based).
+        start: byte offset of the line's first byte.
+        raw: the line's bytes without the newline.
+        obj: the decoded JSON object, ``None`` unless the line is valid.
+        record: the validated record, ``None`` unless the line is valid.
+        error: why the line is invalid, ``None`` when it is valid.
+    """
+
+    number: int
+    start: int
+    raw: bytes
+    obj: dict[str, Any] | None = None
+    record: EpisodeRecord | None = None
+    error: RecordError | None = None
+
+
+@dataclass(frozen=True)
+class JsonlScan:
+    """Every non-blank line of one rollout JSONL file, judged (see :func:`scan_jsonl`).
+
+    Attributes:
+        path: the file.
+        lines: valid and invalid lines in file order, without an interrupted last line.
+        interrupted: an unterminated last line that is not valid JSON (a killed writer),
+            or ``None``.
+        interrupted_reason: why that line does not decode ('' when there is none).
+        valid_end: bytes before the interrupted last line (the file's size without one);
+            an appending writer cuts the file there.
+    """
+
+    path: Path
+    lines: tuple[JsonlLine, ...]
+    interrupted: JsonlLine | None
+    interrupted_reason: str
+    valid_end: int
+
+    @property
+    def valid(self) -> list[JsonlLine]:
+        """The valid lines (each with ``obj`` and ``record``), in file order."""
+        return [ln for ln in self.lines if ln.error is None]
+
+    @property
+    def invalid(self) -> list[JsonlLine]:
+        """The invalid lines (each with ``error``), in file order."""
+        return [ln for ln in self.lines if ln.error is not None]
+
+    def error_message(self) -> str | None:
+        """The first invalid line's error, with how many more there are; ``None`` if none."""
+        bad = self.invalid
+        if not bad:
+            return None
+        more = len(bad) - 1
+        tail = f" (and {more} more invalid line{'s' if more > 1 else ''})" if more else ""
+        return f"{bad[0].error}{tail}"
+
+    def raise_invalid(self, hint: str = "") -> None:
+        """Raise :class:`RecordError` for the first invalid line (``hint`` appended)."""
+        msg = self.error_message()
+        if msg is not None:
+            raise RecordError(msg + hint) from self.invalid[0].error
+
+    def warn_interrupted(self, stacklevel: int = 2) -> None:
+        """Warn (:class:`UserWarning`) about a skipped interrupted last line, if any."""
+        ln = self.interrupted
+        if ln is not None:
+            warnings.warn(
+                f"{self.path}:{ln.number}: skipping an unterminated last line that is not "
+                f"valid JSON (an interrupted write, {len(ln.raw)} bytes): "
+                f"{self.interrupted_reason}",
+                stacklevel=stacklevel + 1,
+            )
+
+
+def _decode_line(raw: bytes, start: int) -> Any:
+    """The JSON value of one line; raises ``ValueError`` saying why it has none (for a
+    byte that is not UTF-8: its offset in the file, ``start`` being the line's)."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"not valid UTF-8: byte 0x{raw[exc.start]:02x} at byte offset "
+            f"{start + exc.start} of the file (column {exc.start + 1} of the line)"
+        ) from exc
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"invalid JSON: {exc.msg} (column {exc.colno})") from exc
+    except (ValueError, RecursionError) as exc:  # e.g. an integer too long to convert
+        raise ValueError(f"invalid JSON: {exc}") from exc
+
+
+def scan_jsonl(
+    path: str | PathLike[str],
+    seen: MutableMapping[EpisodeKey, str] | None = None,
+) -> JsonlScan:
+    """Read one rollout JSONL file and judge every line; the one definition of a valid file.
+
+    A line is valid when it is UTF-8, decodes as JSON, passes :func:`parse_record` and
+    its episode (:func:`episode_key`) was not read before; a repeated episode is an
+    invalid line naming both lines (the first one stays valid). An unterminated last line
+    that is not valid UTF-8 JSON is an interrupted write, reported apart in
+    ``interrupted`` rather than as invalid.
+
+    Args:
+        path: the JSONL file.
+        seen: episodes already read (key → ``"file:line"``), updated with this file's
+            valid lines; pass one mapping over several files to refuse an episode repeated
+            across them (default: ``None``, this file only).
+
+    Raises:
+        RecordError: the file cannot be read (bad lines do not raise: see ``invalid``).
+    """
+    p = Path(path)
+    try:
+        data = p.read_bytes()
     except OSError as exc:
-        raise RecordError(f"{path}: cannot read episode records: {exc}") from exc
-    lines = text.split("\n")
-    last = len(lines) - 1  # index of the text after the final newline ('' if it ends in one)
-    for i, line in enumerate(lines):
-        if not line.strip():
+        raise RecordError(f"{p}: cannot read episode records: {exc}") from exc
+    seen = {} if seen is None else seen
+    out: list[JsonlLine] = []
+    interrupted: JsonlLine | None = None
+    reason = ""
+    valid_end = len(data)
+    chunks = data.split(b"\n")
+    last = len(chunks) - 1  # the bytes after the final newline (b"" when it ends in one)
+    start = 0
+    for i, raw in enumerate(chunks):
+        line_start, start = start, start + len(raw) + 1
+        if not raw.strip():
             continue
-        where = f"{path}:{i + 1}"
+        number = i + 1
+        where = f"{p}:{number}"
         try:
-            obj = json.loads(line)
-        except json.JSONDecodeError as exc:
-            if i == last:
-                warnings.warn(
-                    f"{where}: skipping an unterminated last line that is not valid JSON "
-                    f"(an interrupted write): {exc.msg}",
-                    stacklevel=3,
-                )
-                return
-            raise RecordError(f"{where}: invalid JSON: {exc.msg} (column {exc.colno})") from exc
-        yield parse_record(obj, where=where, base_dir=path.parent)
+            obj = _decode_line(raw, line_start)
+        except ValueError as exc:
+            if i == last:  # a writer killed mid-line leaves no newline
+                interrupted = JsonlLine(number, line_start, raw)
+                reason = str(exc)
+                valid_end = line_start
+                break
+            err = RecordError(f"{where}: {exc}")
+            err.__cause__ = exc  # raised later (raise_invalid): keep the decoding error
+            out.append(JsonlLine(number, line_start, raw, error=err))
+            continue
+        try:
+            rec = parse_record(obj, where=where, base_dir=p.parent)
+        except RecordError as exc:
+            out.append(JsonlLine(number, line_start, raw, error=exc))
+            continue
+        key = episode_key(rec)
+        if key in seen:
+            out.append(JsonlLine(number, line_start, raw, error=_duplicate_error(rec, seen[key])))
+            continue
+        seen[key] = where
+        out.append(JsonlLine(number, line_start, raw, obj=obj, record=rec))
+    return JsonlScan(p, tuple(out), interrupted, reason, valid_end)
 
 
 def load_records(paths: str | PathLike[str] | Sequence[str | PathLike[str]]) -> list[EpisodeRecord]:
-    """Read and validate episode records from one or more JSONL files.
+    """Read and validate episode records from one or more JSONL files (:func:`scan_jsonl`).
 
     Args:
         paths: one path or a sequence of paths.
@@ -360,26 +526,19 @@ def load_records(paths: str | PathLike[str] | Sequence[str | PathLike[str]]) -> 
         The records in file and line order.
 
     Raises:
-        RecordError: on unreadable files, invalid JSON, missing or ill-typed keys, and on
-            an episode (model, training seed, episode id) that occurs twice; the message
-            names the file, the line and the key.
+        RecordError: on unreadable files, bytes that are not UTF-8, invalid JSON, missing
+            or ill-typed keys, and on an episode (model, training seed, episode id) that
+            occurs twice; the message names the file, the line and the key.
     """
     if isinstance(paths, (str, PathLike)):
         paths = [paths]
     records: list[EpisodeRecord] = []
-    seen: dict[tuple[str, int | None, str], str] = {}
+    seen: dict[EpisodeKey, str] = {}
     for p in paths:
-        for rec in _read_jsonl(Path(p)):
-            key = (rec.model, rec.train_seed, rec.episode_id)
-            if key in seen:
-                raise _err(
-                    rec.source,
-                    c.REC_EPISODE_ID,
-                    f"episode {rec.episode_id!r} of model {rec.model!r} (train seed "
-                    f"{rec.train_seed}) already read at {seen[key]}",
-                )
-            seen[key] = rec.source
-            records.append(rec)
+        scan = scan_jsonl(p, seen)
+        scan.raise_invalid()
+        scan.warn_interrupted(stacklevel=2)
+        records.extend(ln.record for ln in scan.valid if ln.record is not None)
     return records
 
 

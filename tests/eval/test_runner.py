@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -203,7 +204,7 @@ def test_resume_skips_finished_and_drops_truncated_line(
     last_start = data.rstrip(b"\n").rfind(b"\n") + 1
     out.write_bytes(data[: last_start + (len(data) - last_start) // 2])  # killed mid-write
     n_agents = len(AGENTS)
-    with pytest.warns(UserWarning, match="truncated last line"):
+    with pytest.warns(UserWarning, match="unterminated last line"):
         results = run(
             make_zero, [TASK], 3, distractors=[0, 2], out=out, model="sir", train_seed=7, **KW
         )
@@ -228,30 +229,64 @@ def test_resume_skips_finished_and_drops_truncated_line(
 
 
 def test_read_jsonl_errors_and_duplicates(zero_run: dict[str, Any], tmp_path: Path) -> None:
+    """Bad lines raise as in sir-explain (one validation: sir_pyg.explain.records), a
+    repeated episode too; write_jsonl appends only new episodes."""
     good = zero_run["out"].read_text().splitlines()
     bad = tmp_path / "bad.jsonl"
     bad.write_text(good[0] + "\n{not json\n" + good[1] + "\n")
-    with pytest.raises(ValueError, match=r"bad\.jsonl:2: not a JSON line"):
+    with pytest.raises(ValueError, match=r"bad\.jsonl:2: invalid JSON"):
         read_jsonl(bad)
     rec = json.loads(good[0])
     del rec["steps"]
     bad.write_text(json.dumps(rec) + "\n")
-    with pytest.raises(
-        ValueError, match=r"bad\.jsonl:1: rollout record lacks key\(s\) \['steps'\]"
-    ):
+    with pytest.raises(ValueError, match=r"bad\.jsonl:1: key 'steps': missing"):
         read_jsonl(bad)
     dup = tmp_path / "dup.jsonl"
     dup.write_text(good[0] + "\n" + good[0] + "\n" + good[1])  # no final newline: kept
-    with pytest.warns(UserWarning, match="repeated episode_id"):
-        records, end = read_jsonl(dup)
-    assert len(records) == 2 and end == dup.stat().st_size
+    first = json.loads(good[0])["episode_id"]
+    with pytest.raises(
+        ValueError,
+        match=rf"dup\.jsonl:2: key 'episode_id': episode {re.escape(repr(first))} .*"
+        rf"already read at {re.escape(str(dup))}:1",
+    ):
+        read_jsonl(dup)
+    ok = tmp_path / "ok.jsonl"
+    ok.write_text(good[0] + "\n" + good[1])  # no final newline: a complete record, kept
+    records, end = read_jsonl(ok)
+    assert len(records) == 2 and end == ok.stat().st_size
     # write_jsonl appends only new ids and repairs the missing newline
     recs = [json.loads(x) for x in good]
-    with pytest.warns(UserWarning, match="repeated episode_id"):
-        written = write_jsonl(dup, recs)
+    written = write_jsonl(ok, recs)
     assert [r[REC_EPISODE_ID] for r in written] == [r[REC_EPISODE_ID] for r in recs[2:]]
-    with pytest.warns(UserWarning, match="repeated episode_id"):
-        assert len(read_jsonl(dup)[0]) == 4
+    assert len(read_jsonl(ok)[0]) == 4
+
+
+def test_resume_drops_a_garbage_line_and_reruns_its_episode(
+    zero_run: dict[str, Any], tmp_path: Path
+) -> None:
+    """A garbage line in the middle stops a resume (naming file, line and flag); with
+    drop_invalid_lines it goes to <file>.rejected and its episode runs again."""
+    out = tmp_path / "results.jsonl"
+    lines = zero_run["out"].read_text().splitlines()
+    out.write_text("\n".join([lines[0], lines[1][:50] + "#garbage", lines[2], lines[3]]) + "\n")
+    before = out.read_bytes()
+    kw = {"distractors": [0, 2], "out": out, "model": "sir", "train_seed": 7, **KW}
+    n_agents = len(AGENTS)
+    with pytest.raises(
+        ValueError, match=r"results\.jsonl:2: invalid JSON.*drop_invalid_lines=True"
+    ):
+        run(make_zero, [TASK], 2, **kw)
+    assert out.read_bytes() == before and len(AGENTS) == n_agents
+    with pytest.warns(UserWarning, match=r"moved 1 invalid line\(s\) \(line 2\)"):
+        results = run(make_zero, [TASK], 2, drop_invalid_lines=True, **kw)
+    assert len(AGENTS) == n_agents + 1 and AGENTS[-1].resets == 1
+    assert (out.parent / "results.jsonl.rejected").read_text() == lines[1][:50] + "#garbage\n"
+    # the re-run episode equals the one lost (frames are not saved this time)
+    assert [{k: v for k, v in r.items() if k != REC_PLANS} for r in strip(results.records)] == [
+        {k: v for k, v in r.items() if k != REC_PLANS} for r in strip(zero_run["results"].records)
+    ]
+    ids = [json.loads(x)[REC_EPISODE_ID] for x in out.read_text().splitlines()]
+    assert sorted(ids) == sorted(r[REC_EPISODE_ID] for r in results)
 
 
 # --- failures --------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ from sir_pyg.explain import (
     load_records,
     parse_record,
 )
+from sir_pyg.explain.records import scan_jsonl
 
 
 def test_round_trip_through_jsonl(tmp_path: Path) -> None:
@@ -149,6 +150,55 @@ def test_duplicate_episode_names_both_lines(tmp_path: Path) -> None:
     # the same episode id under another training seed is another episode
     c = write_jsonl(tmp_path / "c.jsonl", [record_dict(train_seed=1)])
     assert len(load_records([a, c])) == 2
+
+
+def test_duplicate_within_one_file_names_both_lines(tmp_path: Path) -> None:
+    path = write_jsonl(tmp_path / "r.jsonl", [record_dict(), record_dict(), record_dict()])
+    with pytest.raises(RecordError) as info:
+        load_records(path)
+    assert str(info.value) == (
+        f"{path}:2: key 'episode_id': episode 'ep0' of model 'sir' (train seed 0) already "
+        f"read at {path}:1 (and 1 more invalid line)"
+    )
+
+
+def test_bytes_that_are_not_utf8_name_line_and_byte_offset(tmp_path: Path) -> None:
+    first = json.dumps(record_dict()).encode()
+    second = json.dumps(record_dict(episode_id="b", instruction="lift it")).encode()
+    cut = second.index(b"lift it")
+    path = tmp_path / "r.jsonl"
+    path.write_bytes(first + b"\n" + second[:cut] + b"\xc0" + second[cut:] + b"\n")
+    with pytest.raises(RecordError) as info:
+        load_records(path)
+    assert str(info.value) == (
+        f"{path}:2: not valid UTF-8: byte 0xc0 at byte offset {len(first) + 1 + cut} of the "
+        f"file (column {cut + 1} of the line)"
+    )
+    # valid UTF-8 beyond ASCII is fine
+    path.write_text(json.dumps(record_dict(instruction="lève le cube"), ensure_ascii=False) + "\n")
+    assert load_records(path)[0].instruction == "lève le cube"
+
+
+def test_scan_judges_every_line(tmp_path: Path) -> None:
+    good = json.dumps(record_dict())
+    path = tmp_path / "r.jsonl"
+    path.write_text(good + "\n\n{bad\n" + json.dumps(record_dict(steps=-1)) + "\n" + good[:9])
+    scan = scan_jsonl(path)
+    assert [(ln.number, ln.error is None) for ln in scan.lines] == [
+        (1, True),
+        (3, False),
+        (4, False),
+    ]
+    assert [ln.start for ln in scan.lines] == [0, len(good) + 2, len(good) + 7]
+    assert scan.interrupted is not None and scan.interrupted.number == 5
+    assert scan.valid_end == path.stat().st_size - 9
+    assert scan.valid[0].record == parse_record(record_dict(), where=f"{path}:1")
+    assert (
+        scan.error_message() == f"{path}:3: invalid JSON: Expecting property name enclosed "
+        "in double quotes (column 2) (and 1 more invalid line)"
+    )
+    with pytest.raises(RecordError, match=r"\(and 1 more invalid line\); hint$"):
+        scan.raise_invalid("; hint")
 
 
 def test_missing_file_named(tmp_path: Path) -> None:

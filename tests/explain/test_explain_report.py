@@ -212,7 +212,7 @@ def test_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     html = (tmp_path / "o" / "report.html").read_text()
     assert "<title>T</title>" in html and "topk" in html
     bad = write_jsonl(tmp_path / "bad.jsonl", [record_dict(), record_dict(steps="x")])
-    assert main([str(bad), "--out", str(tmp_path / "o2")]) == 1
+    assert main([str(bad), "--out", str(tmp_path / "o2")]) == 2
     err = capsys.readouterr().err
     assert f"{bad}:2: key 'steps'" in err
     assert not (tmp_path / "o2").exists()
