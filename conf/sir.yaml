@@ -3,8 +3,10 @@
 #   lightning fit -c conf/sir.yaml          (make train does this on a fresh machine)
 #
 # SIR = FiLMDecoder node scorer + per-task top-k (k = number of instruction-relevant nodes)
-# + soft-histogram loss (0.1) + instruction-grounded L1, two SparseGATv2 layers, crop (ResNet8,
-# 37-d) + box node features, Split-View (one graph per camera), MDT-style diffusion head.
+# + soft-histogram loss (0.1) + instruction grounding as cross-entropy on the node scores
+# (grounding_loss: bce below; the paper's L1 on the node weights: conf/variants/sir_l1.yaml),
+# two SparseGATv2 layers, crop (ResNet8, 37-d) + box node features, Split-View (one graph per
+# camera), MDT-style diffusion head.
 # On a fresh machine the data module collects the demos with the scripted experts and
 # pre-trains the crop encoder (both resumable), then builds the scene-graph cache.
 # Resume a killed run: lightning fit -c conf/sir.yaml --ckpt_path last

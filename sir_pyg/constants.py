@@ -39,7 +39,7 @@ VARIANTS = (
     VARIANT_SIR,
 )
 
-# --- authors' defaults (DESIGN.md) -------------------------------------------------------
+# --- defaults of the authors' public code (intuitive-robots/SIR_Model) ------------------
 HISTOGRAM_BINS = 10
 HISTOGRAM_SIGMA = 0.05
 HISTOGRAM_WEIGHT = 0.1

@@ -1,4 +1,5 @@
-# Sparsification ablation 'sir': SIR: per-task k, soft-histogram loss and instruction L1 (= conf/sir.yaml).
+# Sparsification ablation 'sir': per-task k, soft-histogram loss and instruction grounding as
+# cross-entropy on the node scores (= conf/sir.yaml; the paper's L1: conf/variants/sir_l1.yaml).
 #   lightning fit -c conf/sir.yaml -c conf/variants/sir.yaml
 trainer:
   default_root_dir: runs/sir
