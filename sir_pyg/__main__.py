@@ -1,6 +1,6 @@
 """``python -m sir_pyg fit|validate|test|predict -c conf/<x>.yaml``."""
 
-from sir_pyg.cli import main
+from sir_pyg.cli import console
 
 if __name__ == "__main__":
-    main()
+    console()

@@ -13,17 +13,37 @@ When the model is a :class:`~sir_pyg.training.PolicyModule`, its dimensions
 (``node_dim``, ``edge_dim``, ``goal_dim``, ``action_dim``, ``proprio_dim``), ``views``,
 ``scene_graph`` and ``text_encoder`` are linked from the data module
 (``link_arguments(..., apply_on="instantiate")``): configs never repeat them.
+
+A refused setting (a parse error, or a ``ValueError``/``TypeError`` of a constructor the
+CLI instantiates, all before any data work) prints one line and exits with status 2::
+
+    lightning: error: data.init_args.batch_size: expected an int, got 'abc'
+
+``--debug`` (anywhere on the command line) or ``SIR_DEBUG=1`` shows the usage and the
+full traceback instead.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import importlib
+import inspect
+import linecache
+import logging
+import re
 import sys
-from collections.abc import Sequence
+import warnings
+from argparse import ArgumentError
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import yaml
 from lightning.pytorch.cli import LightningCLI
+
+from sir_pyg.debug import DEBUG_FLAG, debug_requested
 
 #: data-module attribute → PolicyModule argument, linked when both are instantiated.
 POLICY_LINKS = (
@@ -38,11 +58,402 @@ POLICY_LINKS = (
 )
 POLICY_CLASSES = ("PolicyModule",)
 
+PROG = "lightning"
+
+_PACKAGE_DIR = Path(__file__).resolve().parent
+
+
+class ConfigError(Exception):
+    """A setting the CLI refuses: ``key`` as written after ``--`` on the command line
+    (``data.init_args.batch_size``) and what is wrong with its value."""
+
+    def __init__(self, key: str, detail: str, usage: str | None = None) -> None:
+        super().__init__(f"{key}: {detail}")
+        self.key = key
+        self.detail = detail
+        self.usage = usage
+
+
+# --- jsonargparse's error text -> key and detail ---------------------------------------
+
+# Lines of jsonargparse's error tree that only repeat the structure or the alternatives
+# that were not meant (a ``None`` default makes every class setting ``Union[X, None]``).
+_NOISE = re.compile(
+    r"^(Does not validate against any of the Union subtypes|Subtypes: |Errors:|"
+    r"Given value type: |Given value: |Expected a <class 'NoneType'>)"
+)
+_PARSER_KEY = re.compile(r'^Parser key "([^"]+)":\s*(.*)$')
+_CLASS_PATH = re.compile(r"^Problem with given class_path '([^']+)':\s*(.*)$")
+_NOT_ACCEPTED = re.compile(
+    r"^(?:Option|Key) '([^']+)' is not accepted|"
+    r"^(?:Group|Subcommand) '[^']+' does not accept option '([^']+)'|"
+    r'^No action for (?:destination )?key "([^"]+)"'
+)
+_EXPECTED = re.compile(r"^Expected an? (.+?)(?:\. Got value: (.*))?$")
+_GOT_VALUE = re.compile(r"^(.*?)\.? Got value: (.*)$")
+_TYPE_NAME = re.compile(r"<class '(?:[\w.]*\.)?(\w+)'>")
+_LITERAL = re.compile(r"^(?:typing\.)?Literal\[(.*)\]$")
+#: ``Given value:`` texts that show jsonargparse's structures, not what was typed.
+_STRUCTURED = re.compile(r"^(NestedArg|Namespace)\(|^\{")
+
+
+def _article(noun: str) -> str:
+    return ("an " if noun[:1].lower() in "aeiou" else "a ") + noun
+
+
+def _expected(types: list[str], value: str | None) -> str:
+    names = []
+    for text in types:
+        name = _TYPE_NAME.sub(r"\1", text)
+        if literal := _LITERAL.match(name):
+            name = "one of " + literal[1]
+        elif name.isidentifier():
+            name = _article(name)
+        names.append(name)
+    text = "expected " + " or ".join(dict.fromkeys(names))
+    return f"{text}, got {value!r}" if value is not None else text
+
+
+class _ErrorTree:
+    """jsonargparse's indented error text: its leaves, each with the key path above it,
+    the class paths it names (``Problem with given class_path``) and the values it was
+    given (``Given value: ...``), by key path."""
+
+    def __init__(self, message: str) -> None:
+        path: list[tuple[int, str]] = []
+        self.leaves: list[tuple[list[str], str]] = []
+        self.classes: list[str] = []
+        self.missing: list[str] = []
+        self.given: dict[tuple[str, ...], str] = {}
+        for raw in message.splitlines():
+            text = raw.strip()
+            if not text:
+                continue
+            indent = len(raw) - len(raw.lstrip())
+            if text.startswith("- "):
+                text, indent = text[2:].strip(), indent + 2
+            while path and path[-1][0] >= indent:
+                path.pop()
+            if match := _PARSER_KEY.match(text):
+                path.append((indent, match[1]))
+                text = match[2]
+            elif match := _CLASS_PATH.match(text):
+                cls = _import(match[1])
+                if cls is None:
+                    self.missing.append(match[1])
+                else:
+                    self.classes.append(match[1])
+                # Dataclass settings are written without ``init_args`` (scene_graph.views).
+                if cls is not None and not dataclasses.is_dataclass(cls):
+                    path.append((indent, "init_args"))
+                text = match[2]
+            if text.startswith("Given value: "):
+                self.given[tuple(part for _, part in path)] = text.removeprefix("Given value: ")
+            elif text and not _NOISE.match(text):
+                self.leaves.append(([part for _, part in path], text))
+
+
+def _init_arguments(cls: type) -> list[str]:
+    """The named ``__init__`` arguments of ``cls``."""
+    try:
+        params = inspect.signature(cls).parameters.values()
+    except (TypeError, ValueError):
+        return []
+    return [p.name for p in params if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+
+
+def _import(class_path: str) -> Any:
+    """The object at ``class_path``, or ``None``."""
+    module, _, name = class_path.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError, ValueError):
+        return None
+
+
+def _accepted_keys(class_path: str) -> list[str]:
+    """The ``__init__`` arguments of the class at ``class_path`` (empty when unknown)."""
+    cls = _import(class_path)
+    return _init_arguments(cls) if inspect.isclass(cls) else []
+
+
+def _option_keys(parser: Any) -> list[str]:
+    """Every ``--key`` of ``parser`` and its subcommand parsers, without the dashes."""
+    keys: list[str] = []
+    parsers = [parser]
+    action = getattr(parser, "_subcommands_action", None)
+    if action is not None:
+        parsers += list(action.choices.values())
+    for p in parsers:
+        keys += [
+            o.lstrip("-")
+            for o in getattr(p, "_option_string_actions", {})
+            if o.startswith("--") and not o.endswith("+")  # ``key+``: append to key
+        ]
+    return sorted(set(keys))
+
+
+def _unknown(name: str, known: list[str]) -> str:
+    """What to say of the unknown key ``name``, given the accepted keys ``known`` (written
+    like ``name``: full keys or argument names)."""
+    close = difflib.get_close_matches(name, known, n=3)
+    if close:
+        return "unknown key; did you mean " + " or ".join(repr(c) for c in close) + "?"
+    if known and len(known) <= 40:
+        return "unknown key; accepted: " + ", ".join(known)
+    return "unknown key"
+
+
+def describe_parse_error(message: str, parser: Any = None) -> tuple[str, str]:
+    """``(key, detail)`` of a jsonargparse/argparse error message."""
+    text = message.strip()
+    if match := re.match(r"^unrecognized arguments: (\S+)", text):
+        key = match[1].split("=", 1)[0].lstrip("-")
+        return key, _unknown(key, _option_keys(parser) if parser is not None else [])
+    if match := re.match(r"^argument ([^:]+): (.*)$", text, re.S):
+        option = match[1].split("/")[-1].strip().lstrip("-")
+        if option in ("subcommand", "{fit,validate,test,predict}") or option.startswith("{"):
+            option = "subcommand"
+        return option, " ".join(match[2].split())
+    if match := re.match(r"^the following arguments are required: (.*)$", text):
+        return match[1].split(",")[0].strip().lstrip("-"), "required, not given"
+    tree = _ErrorTree(text)
+    if not tree.leaves:
+        return "config", " ".join(text.split())
+    depth = max(len(p) for p, _ in tree.leaves)
+    deepest = [(p, t) for p, t in tree.leaves if len(p) == depth]
+    parts = deepest[0][0]
+    key = ".".join(parts) or "config"
+    texts = [t for _, t in deepest]
+    for leaf in texts:
+        if match := _NOT_ACCEPTED.match(leaf):
+            name = next(g for g in match.groups() if g)
+            known = _accepted_keys(tree.classes[-1]) if tree.classes else []
+            return f"{key}.{name}" if parts else name, _unknown(name, known)
+    expected = [m for m in map(_EXPECTED.match, texts) if m]
+    if expected and len(expected) == len(texts):
+        value = next((m[2] for m in expected if m[2] is not None), None)
+        given = tree.given.get(tuple(parts))
+        if value is None and given is not None and not _STRUCTURED.match(given):
+            value = given
+        return key, _expected([m[1] for m in expected], value)
+    if tree.missing:
+        reason = next((t for t in texts if not t.startswith("Expected a path")), texts[0])
+        return key, f"cannot import {tree.missing[-1]!r}: {reason}"
+    details = []
+    if len(texts) > 1:
+        # A string may also be read as a config file path: that attempt is not the error.
+        texts = [t for t in texts if not t.startswith("Expected a path")] or texts
+    for leaf in texts:
+        if match := _GOT_VALUE.match(leaf):
+            leaf = f"{match[1][:1].lower()}{match[1][1:]}, got {match[2]!r}"
+        details.append(leaf)
+    return key, "; ".join(dict.fromkeys(details))
+
+
+# --- constructor errors -> key and detail ----------------------------------------------
+
+_KEY_PREFIX = re.compile(
+    r"^`?([A-Za-z_]\w*(?:\.\w+)*)`?(?:\s+settings\s+\[[^\]]*\])?:?\s+(.*)$", re.S
+)
+_UNEXPECTED_KWARG = re.compile(r"(\w+)\.__init__\(\) got an unexpected keyword argument '(\w+)'")
+_COMPONENTS = ("data", "model", "trainer")
+
+
+def _chain(ex: BaseException) -> list[BaseException]:
+    """``ex`` and its causes, outermost first."""
+    out: list[BaseException] = []
+    current: BaseException | None = ex
+    while current is not None and current not in out:
+        out.append(current)
+        current = current.__cause__ or current.__context__
+    return out
+
+
+def _frames(tb: TracebackType | None) -> Iterator[Any]:
+    while tb is not None:
+        yield tb.tb_frame
+        tb = tb.tb_next
+
+
+def _raised_here(ex: BaseException) -> bool:
+    """Whether ``ex`` is a refusal of sir_pyg's own code: a ``raise`` statement in the
+    package (not an error of Python's inside it, which is a bug and keeps its traceback)."""
+    tb = ex.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    if tb is None:
+        return False
+    filename = tb.tb_frame.f_code.co_filename
+    if not Path(filename).resolve().is_relative_to(_PACKAGE_DIR):
+        return False
+    return linecache.getline(filename, tb.tb_lineno).lstrip().startswith("raise ")
+
+
+def _component(chain: list[BaseException]) -> str | None:
+    """``data``/``model``/``trainer``/``trainer.callbacks``: what was being built."""
+    from lightning.pytorch import Callback, LightningDataModule, LightningModule, Trainer
+
+    for ex in chain:
+        for frame in _frames(ex.__traceback__):
+            obj = frame.f_locals.get("self")
+            if isinstance(obj, Trainer):
+                return "trainer"
+            if isinstance(obj, LightningDataModule):
+                return "data"
+            if isinstance(obj, LightningModule):
+                return "model"
+            if isinstance(obj, Callback):
+                return "trainer.callbacks"
+    subtypes = re.search(
+        r"Subtypes: \[<class '[\w.]*\.(LightningDataModule|LightningModule)'", str(chain[0])
+    )
+    if subtypes:
+        return "data" if subtypes[1] == "LightningDataModule" else "model"
+    return None
+
+
+def _cli_key(key: str, component: str | None) -> str:
+    """The command-line spelling of a key named by a constructor's message:
+    ``data.batch_size`` → ``data.init_args.batch_size``; a key of a nested setting
+    (``scene_graph.views``) is placed under the component being built."""
+    parts = key.split(".")
+    if parts[0] not in _COMPONENTS:
+        if component is None:
+            return key
+        parts = [*component.split("."), *parts]
+    if parts[0] in ("data", "model") and parts[1:2] != ["init_args"]:
+        parts.insert(1, "init_args")
+    return ".".join(parts)
+
+
+def _allowed_arguments(name: str, chain: list[BaseException]) -> list[str]:
+    """The ``__init__`` arguments of the class ``name`` seen from where the innermost
+    exception of ``chain`` was raised."""
+    for ex in reversed(chain):
+        for frame in reversed(list(_frames(ex.__traceback__))):
+            cls = frame.f_locals.get(name, frame.f_globals.get(name))
+            if inspect.isclass(cls):
+                return _init_arguments(cls)
+    return []
+
+
+def describe_constructor_error(ex: BaseException) -> tuple[str, str] | None:
+    """``(key, detail)`` of a ``ValueError``/``TypeError`` raised for a bad setting while
+    the CLI instantiates its classes, or ``None`` when it is not one (a bug)."""
+    chain = _chain(ex)
+    own = next(
+        (e for e in chain if isinstance(e, (ValueError, TypeError)) and _raised_here(e)), None
+    )
+    component = _component(chain)
+    if own is not None:
+        message = str(own)
+    elif component == "trainer":
+        # Lightning's Trainer checks its settings in its constructor (accelerator, ...).
+        message = str(ex)
+    else:
+        # The project's error can sit in jsonargparse's union text only (when the
+        # ``None`` alternative was tried first and became the cause).
+        texts = [t for _, t in _ErrorTree(str(ex)).leaves]
+        found = [t for t in texts if (m := _KEY_PREFIX.match(t)) and "." in m[1]]
+        if not found:
+            return None
+        message = found[0]
+    message = " ".join(message.split())
+    match = _KEY_PREFIX.match(message)
+    if match and ("." in match[1] or match[1] in _COMPONENTS):
+        key, detail = _cli_key(match[1], component), match[2]
+    elif component == "trainer" and (named := re.search(r"`(\w+)[=`]", message)):
+        key, detail = f"trainer.{named[1]}", message
+    else:
+        key, detail = component or "config", message
+    if kwarg := _UNEXPECTED_KWARG.search(detail):
+        known = _allowed_arguments(kwarg[1], chain)
+        return f"{key}.{kwarg[2]}", _unknown(kwarg[2], known)
+    return key, detail
+
+
+# --- Lightning's start-up log lines ----------------------------------------------------
+
+
+class _HeldRecord(logging.Filter):
+    """Holds, instead of printing, what one handler is given (see :class:`_HeldLogs`)."""
+
+    def __init__(self, handler: logging.Handler, held: list[tuple[logging.Handler, Any]]):
+        super().__init__()
+        self.handler = handler
+        self.held = held
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        self.held.append((self.handler, record))
+        return False
+
+
+class _HeldLogs:
+    """Holds Lightning's log lines from the end of parsing until the classes are built, so
+    that a refused setting is the only line printed ("Seed set to 0" comes before the
+    classes are built); on success they are printed, in their order."""
+
+    def __init__(self) -> None:
+        self.filters: list[_HeldRecord] = []
+        self.held: list[tuple[logging.Handler, Any]] = []
+
+    def hold(self) -> None:
+        for name in ("lightning.pytorch", "lightning.fabric", ""):
+            for handler in logging.getLogger(name).handlers:
+                held = _HeldRecord(handler, self.held)
+                handler.addFilter(held)
+                self.filters.append(held)
+
+    def release(self, show: bool = True) -> None:
+        for held in self.filters:
+            held.handler.removeFilter(held)
+        records, self.filters, self.held = self.held, [], []
+        if show:
+            for handler, record in records:
+                handler.handle(record)
+
 
 class SirCLI(LightningCLI):
-    """``LightningCLI`` that links the data module's dimensions into policy models."""
+    """``LightningCLI`` that links the data module's dimensions into policy models and
+    reports a refused setting as a :class:`ConfigError`."""
 
     link_policy: bool = False
+    held_logs: _HeldLogs | None = None
+
+    def init_parser(self, **kwargs: Any) -> Any:
+        # Parse errors raise (instead of printing the whole usage), so that parse_arguments
+        # can reduce them to one line.
+        kwargs.setdefault("exit_on_error", False)
+        return super().init_parser(**kwargs)
+
+    def parse_arguments(self, parser: Any, args: Any) -> None:
+        try:
+            super().parse_arguments(parser, args)
+        except ArgumentError as ex:
+            # The usage (shown with --debug) of the subcommand given, like jsonargparse's.
+            given = args if isinstance(args, (list, tuple)) else sys.argv[1:]
+            subparsers = getattr(self, "_subcommand_parsers", {})
+            name = next((a for a in given if a in subparsers), None)
+            sub = getattr(ex, "subcommand_parser", None) or subparsers.get(name, parser)
+            key, detail = describe_parse_error(str(ex), sub)
+            raise ConfigError(key, detail, usage=sub.format_usage()) from ex
+        if self.held_logs is not None:
+            self.held_logs.hold()
+
+    def instantiate_classes(self) -> None:
+        try:
+            super().instantiate_classes()
+        except (ValueError, TypeError) as ex:
+            refused = describe_constructor_error(ex)
+            if refused is None:
+                raise
+            raise ConfigError(*refused) from ex
+
+    def after_instantiate_classes(self) -> None:
+        if self.held_logs is not None:
+            self.held_logs.release()
+        super().after_instantiate_classes()
 
     def before_instantiate_classes(self) -> None:
         """Run folders follow ``trainer.default_root_dir``: a ``ModelCheckpoint`` without
@@ -84,7 +495,10 @@ def _model_class(args: Sequence[str]) -> str | None:
         if arg in ("-c", "--config") and i + 1 < len(items):
             path = Path(items[i + 1])
             if path.is_file():
-                cfg = yaml.safe_load(path.read_text()) or {}
+                try:
+                    cfg = yaml.safe_load(path.read_text()) or {}
+                except yaml.YAMLError:
+                    continue  # the CLI's parser reports it
                 model = cfg.get("model") if isinstance(cfg, dict) else None
                 if isinstance(model, dict) and "class_path" in model:
                     value = str(model["class_path"])
@@ -97,22 +511,56 @@ def _model_class(args: Sequence[str]) -> str | None:
     return found
 
 
-def main(args: Sequence[str] | None = None) -> LightningCLI:
-    """Run the CLI on ``args`` (default: the process's command line)."""
+def main(args: Sequence[str] | None = None, run: bool = True) -> LightningCLI:
+    """Run the CLI on ``args`` (default: the process's command line); ``run=False`` parses
+    and instantiates the classes only.
+
+    A refused setting prints ``lightning: error: <key>: <detail>`` to stderr and exits
+    with status 2 (``SystemExit``); with ``--debug`` or ``SIR_DEBUG=1`` the usage and the
+    :class:`ConfigError` with its full traceback instead.
+    """
     argv = list(args) if args is not None else sys.argv[1:]
+    debug = debug_requested(argv)
+    if DEBUG_FLAG in argv:
+        argv = [a for a in argv if a != DEBUG_FLAG]
+        if args is None:
+            sys.argv[1:] = argv
+        else:
+            args = argv
+    # torch_geometric's import calls the deprecated torch.jit.script: a warning on every
+    # command that is not the user's to act on.
+    warnings.filterwarnings("ignore", message=r"`torch\.jit\.script` is deprecated")
     model = _model_class(argv) or ""
+    held = _HeldLogs()
     cls = type(
         "SirCLI",
         (SirCLI,),
-        {"link_policy": model.rsplit(".", 1)[-1] in POLICY_CLASSES},
+        {"link_policy": model.rsplit(".", 1)[-1] in POLICY_CLASSES, "held_logs": held},
     )
-    return cls(
-        subclass_mode_model=True,
-        subclass_mode_data=True,
-        save_config_kwargs={"overwrite": True},
-        args=list(args) if args is not None else None,
-        auto_configure_optimizers=False,
-    )
+    refused = False
+    try:
+        try:
+            return cls(
+                subclass_mode_model=True,
+                subclass_mode_data=True,
+                save_config_kwargs={"overwrite": True},
+                args=list(args) if args is not None else None,
+                run=run,
+                auto_configure_optimizers=False,
+            )
+        except ArgumentError as ex:
+            # A parse outside parse_arguments: the hyperparameters of --ckpt_path.
+            raise ConfigError(*describe_parse_error(str(ex))) from ex
+    except ConfigError as err:
+        refused = not debug
+        if debug:
+            if err.usage:
+                sys.stderr.write(err.usage)
+            raise
+        sys.stderr.write(f"{PROG}: error: {err}\n")
+        raise SystemExit(2) from None
+    finally:
+        held.release(show=not refused)
 
 
 def console() -> None:
