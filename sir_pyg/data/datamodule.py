@@ -135,6 +135,9 @@ class DemoDataModule(L.LightningDataModule):
         build_workers: processes that build the scene-graph cache
             (:class:`~sir_pyg.data.window_dataset.DemoWindowDataset`); ``0`` builds in
             this process. (default: ``0``)
+        skip_bad_demos: build the scene-graph cache without demos that cannot be read or
+            break the observation contract, listing them in one warning; otherwise the
+            first such demo stops the run with its error. (default: ``False``)
     """
 
     def __init__(
@@ -154,11 +157,64 @@ class DemoDataModule(L.LightningDataModule):
         proprio: bool = False,
         progress: bool = True,
         build_workers: int = 0,
+        skip_bad_demos: bool = False,
     ) -> None:
         super().__init__()
-        if batch_size < 1:
-            raise ValueError(f"data.batch_size must be >= 1, got {batch_size}")
+        # Every setting is checked here, when the CLI builds the data module (before any
+        # data work): prepare_data collects demos and pre-trains encoders for minutes
+        # before setup() would read val_fraction or the loaders batch_size.
+        from sir_pyg.text import TEXT_ENCODERS
+
+        if not str(data_path).strip():
+            raise ValueError(f"data.data_path must name the demo file, got {data_path!r}")
+        if not isinstance(text_encoder, str) or text_encoder.strip().lower() not in TEXT_ENCODERS:
+            raise ValueError(
+                f"data.text_encoder must be one of {tuple(sorted(TEXT_ENCODERS))}, "
+                f"got {text_encoder!r}"
+            )
+        for name, count in (("chunk", chunk), ("stride", stride), ("batch_size", batch_size)):
+            if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+                raise ValueError(f"data.{name} must be an int >= 1, got {count!r}")
+        if isinstance(val_fraction, bool) or not 0.0 < float(val_fraction) < 1.0:
+            raise ValueError(f"data.val_fraction must be in (0, 1), got {val_fraction!r}")
+        check_build_workers(num_workers, "data.num_workers")
         check_build_workers(build_workers, "data.build_workers")
+        if collect is not None:
+            from sir_pyg.envs import CAMERAS
+
+            suite_tasks(collect.tasks)  # names data.collect.tasks when one is unknown
+            for name, count in (
+                ("demos_per_task", collect.demos_per_task),
+                ("workers", collect.workers),
+                ("image_size", collect.image_size),
+                ("max_steps", collect.max_steps),
+            ):
+                if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+                    raise ValueError(f"data.collect.{name} must be an int >= 1, got {count!r}")
+            for name, value in (("seed", collect.seed), ("noise", collect.noise)):
+                if value < 0:
+                    raise ValueError(f"data.collect.{name} must be >= 0, got {value!r}")
+            cameras = (scene_graph or SceneGraphConfig()).cameras
+            if not cameras or any(cam not in CAMERAS for cam in cameras):
+                raise ValueError(
+                    f"data.scene_graph.cameras must be among {CAMERAS} to collect demos, "
+                    f"got {list(cameras)!r}"
+                )
+        if pretrain is not None:
+            from sir_pyg.pretrain.crop_autoencoder import ENCODERS
+
+            for name, count in (
+                ("max_epochs", pretrain.max_epochs),
+                ("batch_size", pretrain.batch_size),
+                ("every", pretrain.every),
+            ):
+                if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+                    raise ValueError(f"data.pretrain.{name} must be an int >= 1, got {count!r}")
+            if pretrain.crop_encoder not in ENCODERS:
+                raise ValueError(
+                    f"data.pretrain.crop_encoder must be one of {ENCODERS}, "
+                    f"got {pretrain.crop_encoder!r}"
+                )
         self.data_path = Path(data_path)
         self.scene_graph = scene_graph or SceneGraphConfig()
         self.text_encoder = text_encoder
@@ -174,6 +230,7 @@ class DemoDataModule(L.LightningDataModule):
         self.proprio = proprio
         self.progress = progress
         self.build_workers = build_workers
+        self.skip_bad_demos = skip_bad_demos
         self.dataset: DemoWindowDataset | None = None
         self.train_demos: list[str] = []
         self.val_demos: list[str] = []
@@ -272,6 +329,7 @@ class DemoDataModule(L.LightningDataModule):
             cache_dir=self.cache_dir,
             progress=self.progress,
             build_workers=self.build_workers,
+            skip_bad_demos=self.skip_bad_demos,
         )
         self.train_demos, self.val_demos = split_demos(
             self.dataset.demos, self.val_fraction, self.seed

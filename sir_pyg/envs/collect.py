@@ -72,6 +72,7 @@ import numpy as np
 
 from sir_pyg.data.hdf5 import DemoReader, DemoWriter
 from sir_pyg.data.observation import Observation
+from sir_pyg.debug import debug_requested
 from sir_pyg.envs.make_env import CAMERAS, DEFAULT_CAMERAS, TabletopTask, ensure_gl_backend
 from sir_pyg.envs.tasks import FAMILIES, TASKS, resolve_tasks
 from sir_pyg.processes import die_with_parent
@@ -771,7 +772,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as err:  # every failure is reported as one, never as "partial"
         message = f"{type(err).__name__}: {err}" if not isinstance(err, ValueError) else str(err)
         outcome(status="error", error=message)
-        if os.environ.get("SIR_DEBUG"):
+        if debug_requested():
             raise
         print(f"error: {message}", file=sys.stderr)
         return 2

@@ -274,6 +274,13 @@ def test_skip_bad_demos_leaves_them_out_and_lists_them(tmp_path: Path, workers: 
     with pytest.warns(UserWarning, match="2 bad demo"):
         again = make(path, skip_bad_demos=True)
     assert again.cache_file == ds.cache_file and again.skipped_demos == ds.skipped_demos
+    # the data module passes the setting on, and splits only the kept demos
+    dm = DemoDataModule(
+        str(path), CONFIG, text_encoder="hashing", val_fraction=0.5, skip_bad_demos=True
+    )
+    with pytest.warns(UserWarning, match="2 bad demo"):
+        dm.setup()
+    assert sorted(dm.train_demos + dm.val_demos) == ["demo_0", "demo_2"]
 
 
 def test_bad_build_workers(demo_file: Path) -> None:
