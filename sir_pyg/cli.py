@@ -454,6 +454,16 @@ class SirCLI(LightningCLI):
         if self.held_logs is not None:
             self.held_logs.release()
         super().after_instantiate_classes()
+        # Lightning's default checkpoint writer can leave a truncated last.ckpt when killed
+        # while $TMPDIR is on another filesystem (see AtomicCheckpointIO); a plugin the
+        # user configured is kept.
+        from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+        from sir_pyg.training.atomic_checkpoint_io import AtomicCheckpointIO
+
+        strategy = getattr(getattr(self, "trainer", None), "strategy", None)
+        if strategy is not None and type(strategy.checkpoint_io) is TorchCheckpointIO:
+            strategy.checkpoint_io = AtomicCheckpointIO()
 
     def before_instantiate_classes(self) -> None:
         """Run folders follow ``trainer.default_root_dir``: a ``ModelCheckpoint`` without
