@@ -1,11 +1,14 @@
 """Input checks shared by the graph ops.
 
-Each check raises ``ValueError`` with a message that names the offending argument and
-what was wrong with it. Checks that need a host sync (``.item()``) are skipped while
-``torch.compile`` traces, so compiled graphs have no breaks; eager calls always check.
+Each check raises ``ValueError`` (``TypeError`` for a value that is not a tensor) with a
+message that names the offending argument and what was wrong with it. Checks that need a
+host sync (``.item()``) are skipped while ``torch.compile`` traces, so compiled graphs have
+no breaks; eager calls always check.
 """
 
 from __future__ import annotations
+
+from collections.abc import Collection
 
 import torch
 from torch import Tensor
@@ -14,6 +17,52 @@ from torch import Tensor
 def tracing() -> bool:
     """``True`` while torch.compile / torch.jit traces (data-dependent checks are skipped)."""
     return bool(torch.compiler.is_compiling() or torch.jit.is_tracing())
+
+
+def check_tensor(name: str, value: object) -> Tensor:
+    """Return ``value`` if it is a tensor; else raise ``TypeError`` naming it."""
+    if not isinstance(value, Tensor):
+        raise TypeError(f"`{name}` must be a torch.Tensor, got {type(value).__name__}")
+    return value
+
+
+def check_not_meta(name: str, tensor: Tensor) -> None:
+    """Raise if ``tensor`` is a meta tensor (a shape without data): the checks and the
+    layout detection read values, which a meta tensor does not have. Skipped while
+    compiling (the tracer's fake tensors stand in for real ones)."""
+    if not tracing() and tensor.is_meta:
+        raise ValueError(
+            f"`{name}` is a meta tensor (shape {list(tensor.shape)}, no data); its values are "
+            "read, so it must be on a real device (cpu, cuda, ...)"
+        )
+
+
+def allowed_dtypes(dtype: torch.dtype, device: torch.device) -> tuple[torch.dtype, ...]:
+    """The floating dtypes an input of a module with parameters of ``dtype`` on ``device``
+    may have: the parameters' own, and autocast's where autocast is on for that device
+    (its ops hand the next module their lower-precision outputs)."""
+    try:
+        enabled = torch.is_autocast_enabled(device.type)
+    except RuntimeError:  # a device type without autocast (e.g. meta)
+        enabled = False
+    if enabled:
+        low = torch.get_autocast_dtype(device.type)
+        if low != dtype:
+            return (dtype, low)
+    return (dtype,)
+
+
+def check_dtype(name: str, tensor: Tensor, expected: Collection[torch.dtype], why: str) -> None:
+    """Raise unless ``tensor.dtype`` is one of ``expected`` (``why``: whose dtype that is)."""
+    if tensor.dtype not in expected:
+        want = " or ".join(str(d) for d in expected)
+        raise ValueError(f"`{name}` has dtype {tensor.dtype}, expected {want} ({why})")
+
+
+def check_device(name: str, tensor: Tensor, expected: torch.device, why: str) -> None:
+    """Raise unless ``tensor`` is on ``expected`` (``why``: whose device that is)."""
+    if tensor.device != expected:
+        raise ValueError(f"`{name}` is on device {tensor.device}, expected {expected} ({why})")
 
 
 def check_shape(name: str, tensor: Tensor, shape: tuple[int | None, ...]) -> None:

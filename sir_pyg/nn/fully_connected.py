@@ -55,16 +55,25 @@ class FullyConnectedLayout:
         num_edges: total edge count ``E``.
         graph_size: ``[B]`` long node count per graph, in node order.
         buckets: the :class:`DenseBucket` groups covering every graph exactly once.
+        max_graph_size: node count of the largest graph (checked against
+            :attr:`~sir_pyg.nn.SparseGATv2.dense_max_nodes`).
     """
 
     num_nodes: int
     num_edges: int
     graph_size: Tensor
     buckets: tuple[DenseBucket, ...]
+    max_graph_size: int
 
     @property
     def num_graphs(self) -> int:
         return int(self.graph_size.numel())
+
+    @property
+    def num_pairs(self) -> int:
+        """Ordered node pairs (padding included) the dense layout computes: ``sum G n^2``
+        over the buckets."""
+        return sum(b.num_graphs * b.size * b.size for b in self.buckets)
 
     @property
     def padding_fraction(self) -> float:
@@ -179,4 +188,5 @@ def _build_layout(
         num_edges=int(edge_index.size(1)),
         graph_size=graph_size,
         buckets=tuple(buckets),
+        max_graph_size=int(graph_size.max()),
     )

@@ -11,7 +11,17 @@ from torch import Tensor, nn
 
 from sir_pyg import constants as c
 from sir_pyg.compile_fallback import CompileGaveUpError, FallbackCompiled, compile_attempts, on_cpu
-from sir_pyg.nn._validation import check_batch, check_finite, check_shape, tracing
+from sir_pyg.nn._validation import (
+    allowed_dtypes,
+    check_batch,
+    check_device,
+    check_dtype,
+    check_finite,
+    check_not_meta,
+    check_shape,
+    check_tensor,
+    tracing,
+)
 from sir_pyg.nn.film_decoder import FiLMDecoder
 from sir_pyg.nn.instruction_grounding_loss import (
     GROUNDING_LOSSES,
@@ -319,7 +329,8 @@ class SceneGraphEncoder(nn.Module):
 
         Args:
             x: ``[N, in_channels]`` node features.
-            edge_index: ``[2, E]`` long (fully connected per graph, no self loops).
+            edge_index: ``[2, E]`` long (fully connected per graph, no self loops; edges
+                between two graphs of the batch are refused).
             batch: ``[N]`` long PyG batch vector.
             goal: ``[B, goal_channels]`` goal embeddings.
             edge_attr: ``[E, edge_dim]`` edge features. (default: ``None``)
@@ -461,10 +472,23 @@ class SceneGraphEncoder(nn.Module):
         k: Tensor | None,
         relevant: Tensor | None,
     ) -> int:
+        # Type, meta and device first, before any check reads values.
+        param = self.lin_in.weight
+        inputs = {"x": x, "edge_index": edge_index, "batch": batch, "goal": goal}
+        optional = {"edge_attr": edge_attr, "k": k, "relevant": relevant}
+        inputs.update({name: t for name, t in optional.items() if t is not None})
+        for name, value in inputs.items():
+            check_tensor(name, value)
+            check_not_meta(name, value)
+            check_device(name, value, param.device, "the device of the encoder's parameters")
         if x.dim() != 2 or x.size(1) != self.in_channels or not x.is_floating_point():
             raise ValueError(
                 f"`x` must be a float tensor [N, {self.in_channels}], got {list(x.shape)} {x.dtype}"
             )
+        allowed = allowed_dtypes(param.dtype, param.device)
+        for name in ("x", "goal", "edge_attr"):
+            if name in inputs:
+                check_dtype(name, inputs[name], allowed, "the dtype of the encoder's parameters")
         num_graphs = check_batch("batch", batch, x.size(0))
         if num_graphs < 0:  # tracing: trust the goal
             num_graphs = goal.size(0)
@@ -481,6 +505,19 @@ class SceneGraphEncoder(nn.Module):
             if lo < 0 or hi >= x.size(0):
                 raise ValueError(
                     f"`edge_index` refers to nodes outside [0, {x.size(0)}): min {lo}, max {hi}"
+                )
+            # Each scene graph is encoded on its own (scorer, node mask, pooling per graph):
+            # an edge between two graphs of the batch would mix them silently.
+            graph_of = batch.index_select(0, edge_index.view(-1)).view(2, -1)
+            cross = graph_of[0] != graph_of[1]
+            if bool(cross.any()):
+                first = int(cross.nonzero()[0, 0])
+                src, dst = edge_index[:, first].tolist()
+                g_src, g_dst = graph_of[:, first].tolist()
+                raise ValueError(
+                    f"`edge_index` connects different graphs of the batch: edge {first} "
+                    f"({src} -> {dst}) goes from graph {g_src} to graph {g_dst}; "
+                    "edges must stay inside one scene graph (batch[src] == batch[dst])"
                 )
         if k is not None:
             if k.dtype != torch.long:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import weakref
 from typing import Any, cast
 
 import torch
@@ -13,12 +12,38 @@ from torch_geometric.typing import SparseTensor, torch_sparse
 from torch_geometric.utils import add_self_loops, is_torch_sparse_tensor, remove_self_loops, scatter
 from torch_geometric.utils.sparse import set_sparse_value
 
-from sir_pyg.nn._validation import check_finite, check_range, tracing
+from sir_pyg.nn._validation import (
+    allowed_dtypes,
+    check_device,
+    check_dtype,
+    check_finite,
+    check_not_meta,
+    check_range,
+    check_tensor,
+    tracing,
+)
 from sir_pyg.nn.dense_gatv2_logits import dense_gatv2_logits
 from sir_pyg.nn.fully_connected import DenseBucket, FullyConnectedLayout, fully_connected_layout
 from sir_pyg.nn.fused_gatv2 import fused_gatv2_aggregate, fused_gatv2_logits
 
 _REDUCE_FILLS = ("add", "sum", "mean", "min", "max", "mul")
+
+# Defaults of the rule that picks the dense path for a fully connected batch: the crossover
+# against the sparse path measured by benchmarks/bench_dense_crossover.py (forward +
+# backward, by graph size and batch size; docs/dense_crossover.md).
+
+#: Least attention work, ``(E + N) * heads * out_channels`` pre-activation elements, for
+#: which the dense path is taken: one chunk of the kernels. Below it the dense path's fixed
+#: costs (layout detection, per-bucket gathers and scatters) are not paid back.
+DENSE_MIN_ELEMENTS = 1 << 19
+#: Most padded dense pairs per real pair (edges and self loops) for which the dense path is
+#: taken: rounding sizes up to ``bucket_multiple`` costs work and memory in proportion
+#: (a batch of 5-node graphs padded to 8 computes 2.56 times the pairs).
+DENSE_MAX_PADDING = 1.25
+#: Largest graph (nodes) the dense path takes; ``None``: any. With the dense logits chunked
+#: by rows within a graph, the dense path keeps up with the sparse one at every measured
+#: size, so there is no upper limit by default.
+DENSE_MAX_NODES: int | None = None
 
 
 class SparseGATv2(GATv2Conv):
@@ -62,10 +87,15 @@ class SparseGATv2(GATv2Conv):
 
     - ``"dense"``: :obj:`x` is one tensor and :obj:`edge_index` a batch of fully connected
       graphs (detected exactly, see
-      :func:`~sir_pyg.nn.fully_connected.fully_connected_layout`). Graphs are grouped by
-      size; logits come from :func:`~sir_pyg.nn.dense_gatv2_logits.dense_gatv2_logits`
-      (chunked, recomputed in backward) and aggregation is a batched matrix product.
-    - ``"sparse"``: any other graph. :mod:`~sir_pyg.nn.fused_gatv2` computes logits and
+      :func:`~sir_pyg.nn.fully_connected.fully_connected_layout`) where the dense path is
+      the cheaper one: at least :obj:`dense_min_elements` of attention work, at most
+      :obj:`dense_max_padding` padded pairs per real pair and no graph above
+      :obj:`dense_max_nodes` nodes (the measured crossover, ``docs/dense_crossover.md``).
+      Graphs are grouped by size; logits come from
+      :func:`~sir_pyg.nn.dense_gatv2_logits.dense_gatv2_logits` (chunked, recomputed in
+      backward) and aggregation is a batched matrix product.
+    - ``"sparse"``: any other graph, and fully connected batches outside those limits.
+      :mod:`~sir_pyg.nn.fused_gatv2` computes logits and
       aggregation over chunks of edges, so no :math:`(|\mathcal{E}|, H, C)` tensor is kept
       for backward.
     - ``"message_passing"``: PyG's own ``edge_updater``/``propagate`` with :obj:`alpha`
@@ -75,6 +105,11 @@ class SparseGATv2(GATv2Conv):
       reads :obj:`alpha` there), in explain mode, and with ``decomposed_layers > 1``.
 
     The fused paths are first-order differentiable (no double backward).
+
+    Inputs are checked before a path is chosen, so every path refuses the same inputs with
+    the same message: :obj:`x`, :obj:`edge_attr` and :obj:`edge_weight` must have the
+    parameters' dtype (or autocast's, under autocast) and every tensor the parameters'
+    device; meta tensors are refused (their values are read).
 
     Args:
         in_channels (int or tuple): Size of each input sample, or ``-1`` (lazy). A tuple
@@ -98,6 +133,14 @@ class SparseGATv2(GATv2Conv):
             (default: ``True``)
         bucket_multiple (int, optional): Graph sizes are rounded up to this multiple to
             group mixed sizes in the dense path. (default: ``4``)
+        dense_min_elements (int, optional): Least attention work for the dense path, in
+            pre-activation elements ``(E + N) * heads * out_channels`` (``E`` alone without
+            self loops); ``0``: no minimum. (default: :data:`DENSE_MIN_ELEMENTS`)
+        dense_max_padding (float, optional): Most padded dense pairs per real pair (edges
+            and self loops) for the dense path; ``None``: no limit.
+            (default: :data:`DENSE_MAX_PADDING`)
+        dense_max_nodes (int, optional): Largest graph, in nodes, the dense path takes;
+            ``None``: no limit. (default: :data:`DENSE_MAX_NODES`)
         **kwargs (optional): Arguments of :class:`~torch_geometric.nn.conv.MessagePassing`.
 
     Shapes:
@@ -133,6 +176,9 @@ class SparseGATv2(GATv2Conv):
         residual: bool = False,
         fast_path: bool = True,
         bucket_multiple: int = 4,
+        dense_min_elements: int = DENSE_MIN_ELEMENTS,
+        dense_max_padding: float | None = DENSE_MAX_PADDING,
+        dense_max_nodes: int | None = DENSE_MAX_NODES,
         **kwargs: Any,
     ) -> None:
         if isinstance(fill_value, str) and fill_value not in _REDUCE_FILLS:
@@ -142,6 +188,12 @@ class SparseGATv2(GATv2Conv):
             )
         if bucket_multiple < 1:
             raise ValueError(f"`bucket_multiple` must be >= 1, got {bucket_multiple}")
+        if dense_min_elements < 0:
+            raise ValueError(f"`dense_min_elements` must be >= 0, got {dense_min_elements}")
+        if dense_max_padding is not None and not dense_max_padding >= 1.0:
+            raise ValueError(f"`dense_max_padding` must be None or >= 1, got {dense_max_padding}")
+        if dense_max_nodes is not None and dense_max_nodes < 1:
+            raise ValueError(f"`dense_max_nodes` must be None or >= 1, got {dense_max_nodes}")
         super().__init__(
             in_channels,
             out_channels,
@@ -159,6 +211,9 @@ class SparseGATv2(GATv2Conv):
         )
         self.fast_path = fast_path
         self.bucket_multiple = bucket_multiple
+        self.dense_min_elements = dense_min_elements
+        self.dense_max_padding = dense_max_padding
+        self.dense_max_nodes = dense_max_nodes
         #: Which path the last forward call took: ``"dense"``, ``"sparse"`` or ``"pyg"``.
         self.last_path: str = ""
 
@@ -189,6 +244,7 @@ class SparseGATv2(GATv2Conv):
                     "adjacency (a sparse adjacency's values are ignored, as in GATv2Conv; "
                     "convert it with torch_geometric.utils.to_edge_index)"
                 )
+            self._check_features(x)
             self.last_path = "pyg"
             return self._adjacency_forward(x, edge_index, edge_attr, return_attention_weights)
 
@@ -202,7 +258,7 @@ class SparseGATv2(GATv2Conv):
         message_passing = self._needs_message_passing()
         layout: FullyConnectedLayout | None = None
         if self.fast_path and isinstance(x, Tensor) and not message_passing:
-            layout = _cached_layout(edge_index, x.size(0), self.bucket_multiple)
+            layout = self._dense_layout(edge_index, x.size(0))
 
         if layout is not None:
             self.last_path = "dense"
@@ -242,6 +298,28 @@ class SparseGATv2(GATv2Conv):
         return out
 
     # ------------------------------------------------------------------------------------
+    def _dense_layout(self, edge_index: Tensor, num_nodes: int) -> FullyConnectedLayout | None:
+        """The batch's dense layout where the dense path is to run, else ``None``: fully
+        connected, and inside :attr:`dense_min_elements`, :attr:`dense_max_padding` and
+        :attr:`dense_max_nodes` (the first and last are decided before the detection)."""
+        num_edges = edge_index.size(1)
+        pairs = num_edges + (num_nodes if self.add_self_loops else 0)
+        if pairs * self.heads * self.out_channels < self.dense_min_elements:
+            return None
+        limit = self.dense_max_nodes
+        # Complete graphs of at most `limit` nodes have at most `limit - 1` edges per node.
+        if limit is not None and num_edges > num_nodes * (limit - 1):
+            return None
+        layout = _cached_layout(edge_index, num_nodes, self.bucket_multiple)
+        if layout is None:
+            return None
+        if limit is not None and layout.max_graph_size > limit:
+            return None
+        padding = self.dense_max_padding
+        if padding is not None and layout.num_pairs > padding * max(pairs, 1):
+            return None
+        return layout
+
     def _needs_message_passing(self) -> bool:
         """Use PyG's ``edge_updater``/``propagate`` (with its hooks, explain mode and
         templates) instead of the fused kernels: while compiling (static graph, inductor
@@ -355,6 +433,24 @@ class SparseGATv2(GATv2Conv):
             return out, (set_sparse_value(adj, alpha), alpha)
         return out
 
+    def _check_features(self, x: Tensor | tuple[Tensor, Tensor | None]) -> None:
+        """Type, meta, device and dtype checks of the node features (named ``x``, or
+        ``x[0]``/``x[1]`` for a bipartite pair)."""
+        if isinstance(x, (tuple, list)):
+            if len(x) != 2:
+                raise ValueError(f"`x` must be a tensor or a (source, target) pair, got {len(x)}")
+            named = [("x[0]", check_tensor("x[0]", x[0]))]
+            if x[1] is not None:
+                named.append(("x[1]", check_tensor("x[1]", x[1])))
+        else:
+            named = [("x", check_tensor("x", x))]
+        dtype, device = self.att.dtype, self.att.device
+        allowed = allowed_dtypes(dtype, device)
+        for name, t in named:
+            check_not_meta(name, t)
+            check_device(name, t, device, "the device of the layer's parameters")
+            check_dtype(name, t, allowed, "the dtype of the layer's parameters")
+
     def _check_inputs(
         self,
         x: Tensor | tuple[Tensor, Tensor | None],
@@ -362,6 +458,21 @@ class SparseGATv2(GATv2Conv):
         edge_attr: Tensor | None,
         edge_weight: Tensor | None,
     ) -> None:
+        # Type, meta, device and dtype first: every path then refuses the same inputs with
+        # the same message, before any check reads values.
+        self._check_features(x)
+        dtype, device = self.att.dtype, self.att.device
+        allowed = allowed_dtypes(dtype, device)
+        where = "the device of the layer's parameters"
+        check_tensor("edge_index", edge_index)
+        check_not_meta("edge_index", edge_index)
+        check_device("edge_index", edge_index, device, where)
+        for name, value in (("edge_attr", edge_attr), ("edge_weight", edge_weight)):
+            if value is None:
+                continue
+            check_tensor(name, value)
+            check_not_meta(name, value)
+            check_device(name, value, device, where)
         x_src = x if isinstance(x, Tensor) else x[0]
         if x_src.dim() != 2:
             raise ValueError(f"`x` must be 2-D [num_nodes, in_channels], got {list(x_src.shape)}")
@@ -378,6 +489,7 @@ class SparseGATv2(GATv2Conv):
                 )
             if self.lin_edge is None:
                 raise ValueError("`edge_attr` was given but the layer has `edge_dim=None`")
+            check_dtype("edge_attr", edge_attr, allowed, "the dtype of the layer's parameters")
             check_finite("edge_attr", edge_attr)
         if edge_weight is not None:
             if edge_weight.dim() != 1 or edge_weight.numel() != num_edges:
@@ -386,6 +498,7 @@ class SparseGATv2(GATv2Conv):
                 )
             if not edge_weight.is_floating_point():
                 raise ValueError(f"`edge_weight` must be floating point, got {edge_weight.dtype}")
+            check_dtype("edge_weight", edge_weight, allowed, "the dtype of the layer's parameters")
             check_finite("edge_weight", edge_weight)
             check_range("edge_weight", edge_weight, 0.0, None)
         check_finite("x", x_src)
@@ -622,8 +735,10 @@ def _dense_masked_softmax(logits: Tensor, mask: Tensor) -> Tensor:
 
 
 #: The last detected layout: consecutive layers on the same ``edge_index`` (the SIR
-#: encoder's two SparseGATv2 blocks) detect it once. One entry, keyed on the tensor object
-#: (a weak reference), its storage and its in-place version counter.
+#: encoder's two SparseGATv2 blocks) detect it once. One entry, keyed on the content of
+#: ``edge_index`` (a private copy, compared in full on every lookup), the node count and
+#: the bucket multiple. Pointer and version counter are not enough: a write through memory
+#: shared with numpy (``torch.from_numpy``) bumps neither, and the layout would go stale.
 _LAST_LAYOUT: list[Any] = [None]
 
 
@@ -632,12 +747,17 @@ def _cached_layout(
 ) -> FullyConnectedLayout | None:
     if tracing():
         return fully_connected_layout(edge_index, num_nodes, bucket_multiple)
-    key = (edge_index.data_ptr(), edge_index._version, tuple(edge_index.shape), num_nodes)
     entry = _LAST_LAYOUT[0]
     if entry is not None:
-        ref, last_key, last_multiple, layout = entry
-        if ref() is edge_index and last_key == key and last_multiple == bucket_multiple:
+        copy, last_nodes, last_multiple, layout = entry
+        if (
+            last_nodes == num_nodes
+            and last_multiple == bucket_multiple
+            and copy.shape == edge_index.shape
+            and copy.device == edge_index.device
+            and torch.equal(copy, edge_index)
+        ):
             return cast(FullyConnectedLayout | None, layout)
     layout = fully_connected_layout(edge_index, num_nodes, bucket_multiple)
-    _LAST_LAYOUT[0] = (weakref.ref(edge_index), key, bucket_multiple, layout)
+    _LAST_LAYOUT[0] = (edge_index.clone(), num_nodes, bucket_multiple, layout)
     return layout

@@ -146,3 +146,39 @@ def test_errors() -> None:
         dense_gatv2_logits(xr, xl, att, 0.2, attr, None)
     with pytest.raises(ValueError, match="given together"):
         dense_gatv2_logits(xr, xl, att, 0.2, None, w_edge)
+
+
+@pytest.mark.parametrize("d", [None, 1, 3])
+@pytest.mark.parametrize("rows", [1, 2, 4])
+def test_row_chunks_of_one_large_graph_match_naive_and_gradcheck(d: int | None, rows: int) -> None:
+    """A graph bigger than a chunk is split into target-row ranges (ragged last range
+    included); values and gradients of every input stay exact."""
+    G, n, H, C = 2, 5, 2, 2
+    inputs = [t.requires_grad_() if t is not None else None for t in make_inputs(8, G, n, H, C, d)]
+    xr, xl, att, attr, w_edge = inputs
+    elements = rows * n * H * C  # `rows` target rows per chunk, less than one graph
+    got = dense_gatv2_logits(xr, xl, att, 0.2, attr, w_edge, chunk_elements=elements)
+    torch.testing.assert_close(
+        got, naive_logits(xr, xl, att, 0.2, attr, w_edge), atol=1e-12, rtol=1e-10
+    )
+
+    def fn(*args: torch.Tensor) -> torch.Tensor:
+        edge = args[3:] if len(args) == 5 else (None, None)
+        return dense_gatv2_logits(*args[:3], 0.2, *edge, chunk_elements=elements)
+
+    args = (xr, xl, att) if d is None else (xr, xl, att, attr, w_edge)
+    assert torch.autograd.gradcheck(fn, args, eps=1e-6, atol=1e-5)
+
+
+def test_chunks_never_exceed_the_budget_beyond_one_row() -> None:
+    from sir_pyg.nn.dense_gatv2_logits import _pieces
+
+    for G, n, per_row, budget in [(3, 100, 64 * 100, 10_000), (1, 1000, 1000 * 512, 1 << 19)]:
+        pieces = _pieces(G, n, per_row, budget)
+        covered = sorted(
+            (g, i) for g0, g1, i0, i1 in pieces for g in range(g0, g1) for i in range(i0, i1)
+        )
+        assert covered == [(g, i) for g in range(G) for i in range(n)]  # each row exactly once
+        assert all(
+            (g1 - g0) * (i1 - i0) * per_row <= max(budget, per_row) for g0, g1, i0, i1 in pieces
+        )

@@ -8,6 +8,7 @@ and batches them with :meth:`torch_geometric.data.Batch.from_data_list`.
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 
 import pytest
 import torch
@@ -132,6 +133,14 @@ def perturb_removed(b: Batch, mask: Tensor, gen: torch.Generator) -> tuple[Tenso
 
 def gatv2_layers(encoder: SceneGraphEncoder) -> list[SparseGATv2]:
     return [m for m in encoder.modules() if isinstance(m, SparseGATv2)]
+
+
+def dense_at_any_size(encoder: SceneGraphEncoder) -> SceneGraphEncoder:
+    """The GNN layers take the dense path on every fully connected batch: the test graphs
+    are far below the default rule's crossover, where the layers would go sparse."""
+    for m in gatv2_layers(encoder):
+        m.dense_min_elements, m.dense_max_padding = 0, None
+    return encoder
 
 
 # --- 1. variants, losses ----------------------------------------------------------------------
@@ -367,7 +376,7 @@ def test_removed_node_score_gradient_flows_only_through_straight_through() -> No
 @pytest.mark.parametrize("variant", (c.VARIANT_NONE, c.VARIANT_THRESHOLD, c.VARIANT_SIR))
 def test_dense_fast_path_matches_sparse_path(variant: str) -> None:
     b = make_batch([1, 3, 6, 9, 4, 2], seed=12)
-    dense = make_encoder(variant)
+    dense = dense_at_any_size(make_encoder(variant))
     sparse = copy.deepcopy(dense)
     for m in sparse.modules():
         if isinstance(m, SparseGATv2):
@@ -402,7 +411,7 @@ def test_non_fully_connected_batch_takes_the_sparse_path() -> None:
     b = make_batch([4, 5], seed=13)
     keep = torch.ones(b.edge_index.size(1), dtype=torch.bool)
     keep[0] = False  # drop one edge: no longer a complete digraph
-    encoder = make_encoder(c.VARIANT_SIR).eval()
+    encoder = dense_at_any_size(make_encoder(c.VARIANT_SIR).eval())
     encode(encoder, b, edge_index=b.edge_index[:, keep], edge_attr=b.edge_attr[keep])
     assert [m.last_path for m in gatv2_layers(encoder)] == ["sparse", "sparse"]
     encode(encoder, b)
@@ -548,6 +557,98 @@ def test_other_input_errors() -> None:
         encode(sir, b, batch=b.batch.flip(0))
     with pytest.raises(ValueError, match="no `goal` field"):
         sir.forward_data(Data(x=b.x, edge_index=b.edge_index))
+
+
+def _expect(message: str, call: Callable[[], object], error: type[Exception] = ValueError) -> None:
+    with pytest.raises(error) as info:
+        call()
+    assert str(info.value) == message
+
+
+def test_edges_between_graphs_of_the_batch_are_refused() -> None:
+    """Issue 21, finding 6: each scene graph is encoded on its own, so an edge from one
+    graph of the batch to another is refused, naming the first such edge."""
+    b = make_batch([3, 4], seed=19)  # nodes 0-2: graph 0, nodes 3-6: graph 1
+    ei = b.edge_index.clone()
+    ei[:, 4] = torch.tensor([1, 5])  # graph 0 -> graph 1
+    ei[:, 9] = torch.tensor([6, 0])  # graph 1 -> graph 0, later
+    message = (
+        "`edge_index` connects different graphs of the batch: edge 4 (1 -> 5) goes from "
+        "graph 0 to graph 1; edges must stay inside one scene graph (batch[src] == batch[dst])"
+    )
+    for variant in (c.VARIANT_SIR, c.VARIANT_NONE):
+        _expect(message, lambda v=variant: encode(make_encoder(v), b, edge_index=ei))
+    ei[:, 4] = b.edge_index[:, 4]
+    _expect(
+        message.replace("edge 4 (1 -> 5) goes from graph 0 to graph 1", "edge 9 (6 -> 0) goes "
+                        "from graph 1 to graph 0"),
+        lambda: encode(make_encoder(c.VARIANT_SIR), b, edge_index=ei),
+    )  # fmt: skip
+    encode(make_encoder(c.VARIANT_SIR), b)  # the batch itself is fine
+
+
+def test_cross_graph_check_is_skipped_while_tracing(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """No host sync for it under torch.compile: with `tracing()` true the check is off."""
+    import sir_pyg.nn.scene_graph_encoder as module
+
+    b = make_batch([3, 4], seed=20)
+    ei = b.edge_index.clone()
+    ei[:, 0] = torch.tensor([0, 3])
+    encoder = make_encoder(c.VARIANT_NONE)
+    with pytest.raises(ValueError, match="connects different graphs"):
+        encode(encoder, b, edge_index=ei)
+    monkeypatch.setattr(module, "tracing", lambda: True)
+    encoder._check_inputs(b.x, ei, b.batch, b.goal, b.edge_attr, b.k, b.relevant)
+
+
+def test_cross_graph_check_has_no_graph_break_under_compile() -> None:
+    torch._dynamo.reset()
+    b = make_batch([3, 4], seed=21)
+    ei = b.edge_index.clone()
+    ei[:, 0] = torch.tensor([0, 3])
+    encoder = make_encoder(c.VARIANT_NONE)
+    check = torch.compile(encoder._check_inputs, fullgraph=True, backend="eager")
+    assert check(b.x, ei, b.batch, b.goal, b.edge_attr, b.k, b.relevant) == b.num_graphs
+    torch._dynamo.reset()
+
+
+def test_wrong_dtypes_devices_and_meta_tensors_are_refused_by_name() -> None:
+    b = make_batch([3, 4], seed=22)
+    sir = make_encoder(c.VARIANT_SIR)
+    why = "(the dtype of the encoder's parameters)"
+    meta_tail = "no data); its values are read, so it must be on a real device (cpu, cuda, ...)"
+    cases: list[tuple[dict[str, object], str]] = [
+        ({"x": b.x.double()}, f"`x` has dtype torch.float64, expected torch.float32 {why}"),
+        ({"x": b.x.half()}, f"`x` has dtype torch.float16, expected torch.float32 {why}"),
+        (
+            {"goal": b.goal.double()},
+            f"`goal` has dtype torch.float64, expected torch.float32 {why}",
+        ),
+        (
+            {"edge_attr": b.edge_attr.half()},
+            f"`edge_attr` has dtype torch.float16, expected torch.float32 {why}",
+        ),
+        ({"x": b.x.to("meta")}, f"`x` is a meta tensor (shape [7, {F_IN}], {meta_tail}"),
+        ({"batch": b.batch.to("meta")}, f"`batch` is a meta tensor (shape [7], {meta_tail}"),
+        (
+            {"edge_index": b.edge_index.to("meta")},
+            f"`edge_index` is a meta tensor (shape [2, 18], {meta_tail}",
+        ),
+        ({"goal": b.goal.to("meta")}, f"`goal` is a meta tensor (shape [2, {G_IN}], {meta_tail}"),
+        ({"k": b.k.to("meta")}, f"`k` is a meta tensor (shape [2], {meta_tail}"),
+    ]
+    for override, message in cases:
+        _expect(message, lambda o=override: encode(sir, b, **o))
+    _expect(
+        "`goal` must be a torch.Tensor, got list", lambda: encode(sir, b, goal=[[0.0]]), TypeError
+    )
+    double = make_encoder(c.VARIANT_SIR).double()
+    encode(double, b, x=b.x.double(), goal=b.goal.double(), edge_attr=b.edge_attr.double())
+    on_meta = make_encoder(c.VARIANT_SIR).to("meta")
+    _expect(
+        "`x` is on device cpu, expected meta (the device of the encoder's parameters)",
+        lambda: encode(on_meta, b),
+    )
 
 
 # --- 9. training sanity ----------------------------------------------------------------------

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import inspect
 import itertools
+import re
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
@@ -21,6 +23,10 @@ from sir_pyg.nn.fully_connected import fully_connected_layout
 FILLS: list[Any] = ["mean", "add", "sum", "max", "min", "mul", 0.5, "tensor", None]
 REDUCE_FILLS = ["mean", "add", "max", "min", "mul"]
 BOOL_TRIPLES = list(itertools.product([True, False], repeat=3))  # bias, share_weights, residual
+#: The dense path on every fully connected batch, however small or padded: most tests check
+#: what the dense path computes on graphs below the default rule's crossover, where a
+#: default layer takes the sparse path (the rule itself is tested in section 12).
+DENSE_ANY_SIZE: dict[str, Any] = {"dense_min_elements": 0, "dense_max_padding": None}
 
 
 @pytest.fixture(autouse=True)
@@ -79,7 +85,7 @@ def make_pair(in_channels: Any, out_channels: int, **kwargs: Any) -> tuple[GATv2
     with torch.no_grad():
         for p in ref.parameters():
             p.add_(0.3 * torch.randn_like(p))
-    layer = SparseGATv2(in_channels, out_channels, **kwargs)
+    layer = SparseGATv2(in_channels, out_channels, **{**DENSE_ANY_SIZE, **kwargs})
     layer.load_state_dict(ref.state_dict())  # strict
     return ref.eval(), layer.eval()
 
@@ -330,7 +336,7 @@ def test_lazy_in_channels(graph: str) -> None:
     ref = GATv2Conv(-1, 4, heads=2, edge_dim=2, residual=True)
     ref(x, ei, ea)  # materialise
     # Initialise a lazy layer by a forward call, then load; and load into an unmaterialised one.
-    lazy = SparseGATv2(-1, 4, heads=2, edge_dim=2, residual=True)
+    lazy = SparseGATv2(-1, 4, heads=2, edge_dim=2, residual=True, **DENSE_ANY_SIZE)
     assert lazy(x, ei, ea).shape == (num_nodes, 8)
     assert lazy.last_path == ("sparse" if graph == "random" else "dense")
     lazy.load_state_dict(ref.state_dict())
@@ -457,7 +463,7 @@ def test_zero_weight_nodes_have_no_influence(fill: Any, kind: str) -> None:
         layer = SparseGATv2(
             4, 3, heads=heads, concat=concat, edge_dim=edge_dim, add_self_loops=add_loops,
             fill_value=fill_arg(fill, edge_dim), residual=residual,
-            fast_path=kind != "fully_connected_sparse",
+            fast_path=kind != "fully_connected_sparse", **DENSE_ANY_SIZE,
         ).eval()  # fmt: skip
         x, ei, ea, nw, w = zero_weight_case(gen, "random" if kind == "random" else "fc", edge_dim)
         removed = nw == 0
@@ -572,7 +578,9 @@ def scratch_gatv2(layer: SparseGATv2, x: Tensor, ei: Tensor, ea: Tensor, w: Tens
 
 @pytest.mark.parametrize("fast_path", [True, False])
 def test_hand_computed_examples(fast_path: bool) -> None:
-    layer = SparseGATv2(3, 2, heads=1, edge_dim=1, fill_value="mean", fast_path=fast_path)
+    layer = SparseGATv2(
+        3, 2, heads=1, edge_dim=1, fill_value="mean", fast_path=fast_path, **DENSE_ANY_SIZE
+    )
     layer = layer.double().eval()
     with torch.no_grad():
         layer.bias.copy_(torch.tensor([0.3, -0.2]))
@@ -629,7 +637,9 @@ def test_edge_weight_gradients_finite_zero_at_zero_and_analytic(
     fast_path: bool, concat: bool
 ) -> None:
     gen = torch.Generator().manual_seed(14)
-    layer = SparseGATv2(4, 3, heads=2, concat=concat, edge_dim=2, fast_path=fast_path).eval()
+    layer = SparseGATv2(
+        4, 3, heads=2, concat=concat, edge_dim=2, fast_path=fast_path, **DENSE_ANY_SIZE
+    ).eval()
     num_nodes, ei = 11, complete_edges([4, 1, 6], gen)
     E = ei.size(1)
     x = torch.randn(num_nodes, 4, generator=gen)
@@ -657,7 +667,8 @@ def test_edge_weight_gradients_finite_zero_at_zero_and_analytic(
 @pytest.mark.parametrize("fill", ["mean", "max"])
 def test_gradcheck_float64(graph: str, fill: str) -> None:
     gen = torch.Generator().manual_seed(15)
-    layer = SparseGATv2(3, 2, heads=2, edge_dim=2, fill_value=fill, residual=True).double().eval()
+    layer = SparseGATv2(3, 2, heads=2, edge_dim=2, fill_value=fill, residual=True, **DENSE_ANY_SIZE)
+    layer = layer.double().eval()
     if graph == "random":
         num_nodes, ei = 6, random_graph(gen, 6, 10)
     else:
@@ -709,6 +720,7 @@ def test_dense_gradients_equal_sparse_gradients(fill: Any) -> None:
         layer = SparseGATv2(
             4, 3, heads=heads, concat=concat, edge_dim=3, add_self_loops=add_loops,
             fill_value=fill_arg(fill, 3), bias=bias, share_weights=share, residual=residual,
+            **DENSE_ANY_SIZE,
         ).eval()  # fmt: skip
         sizes = torch.randint(1, 8, (4,), generator=gen).tolist()
         ei = complete_edges(sizes, gen)
@@ -730,6 +742,7 @@ def test_fast_path_equals_sparse_on_mixed_sizes(bucket_multiple: int, dropout: f
         layer = SparseGATv2(
             5, 4, heads=2, concat=trial % 2 == 0, edge_dim=edge_dim, fill_value=fill,
             dropout=dropout, bucket_multiple=bucket_multiple, residual=trial == 1,
+            **DENSE_ANY_SIZE,
         ).eval()  # fmt: skip
         sizes = [*torch.randint(1, 21, (7,), generator=gen).tolist(), 1, 20]
         sizes = [sizes[i] for i in torch.randperm(len(sizes), generator=gen).tolist()]
@@ -750,7 +763,7 @@ def test_fast_path_equals_sparse_on_mixed_sizes(bucket_multiple: int, dropout: f
 # ----------------------------------------------------------------------------------------
 def _compile_case() -> tuple[SparseGATv2, Tensor, Tensor, Tensor, Tensor]:
     gen = torch.Generator().manual_seed(18)
-    layer = SparseGATv2(4, 3, heads=2, edge_dim=2, residual=True).eval()
+    layer = SparseGATv2(4, 3, heads=2, edge_dim=2, residual=True, **DENSE_ANY_SIZE).eval()
     ei = complete_edges([3, 5, 1], gen)
     x = torch.randn(9, 4, generator=gen)
     ea = torch.randn(ei.size(1), 2, generator=gen)
@@ -812,7 +825,7 @@ def test_attention_explainer() -> None:
     from torch_geometric.explain.algorithm import AttentionExplainer
 
     class Net(torch.nn.Module):
-        def __init__(self, conv: type) -> None:
+        def __init__(self, conv: Callable[..., torch.nn.Module]) -> None:
             super().__init__()
             self.conv1 = conv(4, 8, heads=2)
             self.conv2 = conv(16, 3, heads=1)
@@ -828,7 +841,7 @@ def test_attention_explainer() -> None:
     for conv in (GATv2Conv, SparseGATv2):
         model = reference
         if conv is SparseGATv2:
-            model = Net(SparseGATv2).eval()
+            model = Net(functools.partial(SparseGATv2, **DENSE_ANY_SIZE)).eval()
             model.load_state_dict(reference.state_dict())
             model.conv1.register_forward_hook(lambda m, i, o: paths.append(m.last_path))
         explainer = Explainer(
@@ -950,7 +963,7 @@ def test_repr() -> None:
     assert "fast_path=False" in repr(SparseGATv2(3, 2, fast_path=False))
 
 
-def test_layout_detected_once_per_edge_index_and_again_after_a_change(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+def test_layout_detected_once_per_edge_index_content_and_again_after_a_change(monkeypatch) -> None:  # type: ignore[no-untyped-def]
     import sir_pyg.nn.sparse_gatv2 as module
 
     calls: list[int] = []
@@ -962,18 +975,316 @@ def test_layout_detected_once_per_edge_index_and_again_after_a_change(monkeypatc
     monkeypatch.setattr(module, "fully_connected_layout", counting)
     monkeypatch.setattr(module, "_LAST_LAYOUT", [None])
     torch.manual_seed(0)
-    layers = [SparseGATv2(8, 8, heads=2) for _ in range(2)]
+    layers = [SparseGATv2(8, 8, heads=2, **DENSE_ANY_SIZE) for _ in range(2)]
     x = torch.randn(6, 8)
     src, dst = torch.meshgrid(torch.arange(6), torch.arange(6), indexing="ij")
     edge_index = torch.stack([src[src != dst], dst[src != dst]])
-    want = [layer(x, edge_index.clone()) for layer in layers]  # fresh tensors: no reuse
-    assert len(calls) == 2
+    want = [layer(x, edge_index.clone()) for layer in layers]  # equal content: one detection
+    assert len(calls) == 1
     calls.clear()
-    got = [layer(x, edge_index) for layer in layers]  # two layers, one detection
-    assert len(calls) == 1 and all(layer.last_path == "dense" for layer in layers)
+    got = [layer(x, edge_index) for layer in layers]  # the same content again: none
+    assert calls == [] and all(layer.last_path == "dense" for layer in layers)
     for g, w in zip(got, want):
         torch.testing.assert_close(g, w)
+    layers[0](torch.randn(7, 8), edge_index)  # another node count: detected again
+    assert calls == [7] and layers[0].last_path == "dense"  # node 6 is a singleton
     # an in-place change (here: one edge turned into a self loop) is detected again
     edge_index[1, 0] = edge_index[0, 0]
     layers[0](x, edge_index)
-    assert len(calls) == 2 and layers[0].last_path == "sparse"
+    assert calls == [7, 6] and layers[0].last_path == "sparse"
+
+
+# ----------------------------------------------------------------------------------------
+# 12. Which path: the dense path only where it is the cheaper one
+# ----------------------------------------------------------------------------------------
+def test_default_rule_constants_are_the_constructor_defaults() -> None:
+    import sir_pyg.nn.sparse_gatv2 as module
+
+    layer = SparseGATv2(4, 3)
+    assert layer.dense_min_elements == module.DENSE_MIN_ELEMENTS == 1 << 19
+    assert layer.dense_max_padding == module.DENSE_MAX_PADDING == 1.25
+    assert layer.dense_max_nodes is module.DENSE_MAX_NODES is None
+
+
+def test_rule_by_work_padding_and_size_and_every_choice_equals_the_sparse_path() -> None:
+    gen = torch.Generator().manual_seed(30)
+    # heads * out_channels = 8 elements per pair (edge or self loop)
+    cases: list[tuple[list[int], dict[str, Any], str]] = [
+        ([8] * 4, {"dense_min_elements": 4 * 64 * 8}, "dense"),  # exactly the minimum
+        ([8] * 4, {"dense_min_elements": 4 * 64 * 8 + 1}, "sparse"),  # one element short
+        ([8] * 4, {"dense_min_elements": 0, "dense_max_nodes": 8}, "dense"),
+        ([8, 9], {"dense_min_elements": 0, "dense_max_nodes": 8}, "sparse"),  # one graph above
+        ([8, 8, 9], {"dense_min_elements": 0, "dense_max_padding": None}, "dense"),
+        ([5] * 3, {"dense_min_elements": 0}, "sparse"),  # 5 -> 8: 64 / 25 = 2.56 > 1.25
+        ([5] * 3, {"dense_min_elements": 0, "dense_max_padding": 2.6}, "dense"),
+        ([5] * 3, {"dense_min_elements": 0, "bucket_multiple": 1}, "dense"),  # no padding
+        ([12, 11], {"dense_min_elements": 0}, "dense"),  # 288 / 265 = 1.09
+        ([7] * 2, {"dense_min_elements": 0}, "sparse"),  # 64 / 49 = 1.31
+        ([8] * 4, {}, "sparse"),  # the defaults: 256 pairs * 8 elements, far below a chunk
+    ]
+    for sizes, kwargs, path in cases:
+        layer = SparseGATv2(4, 4, heads=2, edge_dim=1, **kwargs).eval()
+        ei = complete_edges(sizes, gen)
+        x = torch.randn(sum(sizes), 4, generator=gen)
+        ea = torch.rand(ei.size(1), 1, generator=gen)
+        w = torch.rand(ei.size(1), generator=gen)
+        got = layer(x, ei, ea, w)
+        assert layer.last_path == path, (sizes, kwargs)
+        layer.fast_path = False
+        torch.testing.assert_close(got, layer(x, ei, ea, w), atol=1e-5, rtol=1e-5)
+
+
+def test_rule_without_self_loops_counts_edges_only() -> None:
+    ei = complete_edges([8] * 4)  # 224 edges, 256 pairs with self loops
+    x = torch.randn(32, 4)
+    for loops, path in ((True, "dense"), (False, "sparse")):
+        layer = SparseGATv2(4, 4, heads=2, add_self_loops=loops, dense_min_elements=256 * 8)
+        layer(x, ei)
+        assert layer.last_path == path, loops
+
+
+def test_default_rule_on_the_encoders_width() -> None:
+    """The SIR encoder's layers (4 heads x 128 channels): one small scene graph goes
+    sparse; a training batch of 8-node graphs, or one large graph, goes dense; a batch of
+    5-node graphs (padded to 8) goes sparse."""
+    layer = SparseGATv2(128, 128, heads=4, concat=False, edge_dim=1).eval()
+    for sizes, path in (
+        ([10], "sparse"),
+        ([8] * 64, "dense"),
+        ([64], "dense"),
+        ([5] * 64, "sparse"),
+    ):
+        ei = complete_edges(sizes)
+        with torch.no_grad():
+            layer(torch.randn(sum(sizes), 128), ei, torch.rand(ei.size(1), 1))
+        assert layer.last_path == path, sizes
+
+
+def test_batches_refused_by_size_skip_the_detection(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    import sir_pyg.nn.sparse_gatv2 as module
+
+    calls: list[int] = []
+
+    def counting(edge_index: Tensor, num_nodes: int, bucket_multiple: int = 4) -> Any:
+        calls.append(num_nodes)
+        return fully_connected_layout(edge_index, num_nodes, bucket_multiple)
+
+    monkeypatch.setattr(module, "fully_connected_layout", counting)
+    monkeypatch.setattr(module, "_LAST_LAYOUT", [None])
+    ei, x = complete_edges([8]), torch.randn(8, 4)
+    SparseGATv2(4, 1, dense_min_elements=65)(x, ei)  # 64 pairs * 1 element
+    SparseGATv2(4, 1, dense_min_elements=0, dense_max_nodes=7)(x, ei)  # 7 edges per node
+    assert calls == []
+    layer = SparseGATv2(4, 1, dense_min_elements=64, dense_max_nodes=8)
+    layer(x, ei)
+    assert calls == [8] and layer.last_path == "dense"
+
+
+def test_rule_constructor_errors() -> None:
+    cases: list[tuple[dict[str, Any], str]] = [
+        ({"dense_min_elements": -1}, "`dense_min_elements` must be >= 0, got -1"),
+        ({"dense_max_padding": 0.5}, "`dense_max_padding` must be None or >= 1, got 0.5"),
+        ({"dense_max_padding": float("nan")}, "`dense_max_padding` must be None or >= 1, got nan"),
+        ({"dense_max_nodes": 0}, "`dense_max_nodes` must be None or >= 1, got 0"),
+    ]
+    for kwargs, message in cases:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            SparseGATv2(4, 3, **kwargs)
+
+
+def test_large_graph_dense_path_equals_sparse_path() -> None:
+    """A graph whose dense pre-activation exceeds one chunk (row chunks in
+    dense_gatv2_logits) gives the sparse path's values and gradients."""
+    gen = torch.Generator().manual_seed(31)
+    layer = SparseGATv2(6, 16, heads=4, edge_dim=1, **DENSE_ANY_SIZE).eval()
+    ei = complete_edges([100, 3], gen)  # 100 * 100 * 64 > 2**19 elements
+    x = torch.randn(103, 6, generator=gen)
+    ea = torch.rand(ei.size(1), 1, generator=gen)
+    w = torch.rand(ei.size(1), generator=gen)
+    w[torch.rand(ei.size(1), generator=gen) < 0.3] = 0.0
+    _dense_vs_sparse(layer, x, ei, ea, w, gen)
+
+
+# ----------------------------------------------------------------------------------------
+# 13. The layout cache is never stale
+# ----------------------------------------------------------------------------------------
+def fc_edge_index(n: int) -> Tensor:
+    src, dst = torch.meshgrid(torch.arange(n), torch.arange(n), indexing="ij")
+    off = src != dst
+    return torch.stack([src[off], dst[off]])
+
+
+def test_layout_cache_sees_a_write_through_shared_numpy_memory() -> None:
+    """Issue 21, finding 5: a write through a numpy buffer bumps neither pointer nor version
+    counter; the second call must see the new edges (a self loop: not fully connected)."""
+    torch.manual_seed(0)
+    conv = SparseGATv2(8, 8, heads=2, **DENSE_ANY_SIZE).eval()
+    x = torch.randn(5, 8)
+    arr = fc_edge_index(5).numpy().copy()
+    e = torch.from_numpy(arr)
+    conv(x, e)
+    assert conv.last_path == "dense"
+    version, pointer = e._version, e.data_ptr()
+    arr[1, 0] = arr[0, 0]
+    assert (e._version, e.data_ptr()) == (version, pointer)  # invisible to torch
+    got = conv(x, e)
+    assert conv.last_path == "sparse"
+    fresh = SparseGATv2(8, 8, heads=2, fast_path=False).eval()
+    fresh.load_state_dict(conv.state_dict())
+    torch.testing.assert_close(got, fresh(x, torch.from_numpy(arr.copy())), atol=0, rtol=0)
+
+
+def test_layout_cache_sees_an_edge_permutation_through_numpy() -> None:
+    """Still fully connected after the write, but the edges are in another order: a stale
+    layout would put each edge's weight and features on the wrong pair."""
+    gen = torch.Generator().manual_seed(32)
+    conv = SparseGATv2(4, 3, heads=2, edge_dim=1, **DENSE_ANY_SIZE).eval()
+    x = torch.randn(5, 4, generator=gen)
+    arr = fc_edge_index(5).numpy().copy()
+    e = torch.from_numpy(arr)
+    ea = torch.rand(20, 1, generator=gen)
+    w = torch.rand(20, generator=gen)
+    conv(x, e, ea, w)
+    arr[:] = arr[:, torch.randperm(20, generator=gen).numpy()]
+    got, (_, alpha) = conv(x, e, ea, w, return_attention_weights=True)
+    assert conv.last_path == "dense"
+    conv.fast_path = False
+    want, (_, want_alpha) = conv(x, torch.from_numpy(arr.copy()), ea, w, True)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(alpha, want_alpha, atol=1e-5, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------
+# 14. Wrong dtype, device or meta tensors: the same error on every path
+# ----------------------------------------------------------------------------------------
+PATHS = ["dense", "sparse", "message_passing"]
+
+
+def path_case(path: str) -> tuple[SparseGATv2, Tensor, Tensor, Tensor, Tensor]:
+    """A layer and good inputs `(x, edge_index, edge_attr, edge_weight)` that take `path`."""
+    gen = torch.Generator().manual_seed(33)
+    layer = SparseGATv2(4, 3, heads=2, edge_dim=2, fast_path=path != "sparse", **DENSE_ANY_SIZE)
+    if path == "message_passing":
+        layer.register_message_forward_hook(lambda module, inputs, output: output)
+    ei = complete_edges([3, 4], gen)
+    x = torch.randn(7, 4, generator=gen)
+    ea = torch.randn(ei.size(1), 2, generator=gen)
+    w = torch.rand(ei.size(1), generator=gen)
+    layer(x, ei, ea, w)
+    assert layer.last_path == path
+    return layer, x, ei, ea, w
+
+
+def _expect(message: str, call: Callable[[], Any], error: type[Exception] = ValueError) -> None:
+    with pytest.raises(error) as info:
+        call()
+    assert str(info.value) == message
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_wrong_dtypes_are_refused_by_name_on_every_path(path: str) -> None:
+    layer, x, ei, ea, w = path_case(path)
+    why = "(the dtype of the layer's parameters)"
+    want = f"expected torch.float32 {why}"
+    for t in (torch.float64, torch.float16, torch.bfloat16):
+        _expect(f"`x` has dtype {t}, {want}", lambda t=t: layer(x.to(t), ei, ea, w))
+        _expect(f"`edge_attr` has dtype {t}, {want}", lambda t=t: layer(x, ei, ea.to(t), w))
+        _expect(f"`edge_weight` has dtype {t}, {want}", lambda t=t: layer(x, ei, ea, w.to(t)))
+    _expect(
+        f"`edge_attr` has dtype torch.int64, expected torch.float32 {why}",
+        lambda: layer(x, ei, ea.long(), w),
+    )
+    _expect(
+        "`edge_index` must be a long tensor, got torch.int32", lambda: layer(x, ei.int(), ea, w)
+    )
+    _expect(
+        "`edge_weight` must be floating point, got torch.int64", lambda: layer(x, ei, ea, w.long())
+    )
+    # A float64 layer takes float64 inputs, and refuses float32 ones just the same.
+    double = layer.double()
+    double(x.double(), ei, ea.double(), w.double())
+    assert double.last_path == path
+    _expect(
+        "`edge_weight` has dtype torch.float32, expected torch.float64 " + why,
+        lambda: double(x.double(), ei, ea.double(), w),
+    )
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_meta_tensors_are_refused_by_name_on_every_path(path: str) -> None:
+    layer, x, ei, ea, w = path_case(path)
+    tail = "no data); its values are read, so it must be on a real device (cpu, cuda, ...)"
+    meta = {
+        "x": lambda: layer(x.to("meta"), ei, ea, w),
+        "edge_index": lambda: layer(x, ei.to("meta"), ea, w),
+        "edge_attr": lambda: layer(x, ei, ea.to("meta"), w),
+        "edge_weight": lambda: layer(x, ei, ea, w.to("meta")),
+    }
+    shapes = {"x": x.shape, "edge_index": ei.shape, "edge_attr": ea.shape, "edge_weight": w.shape}
+    for name, call in meta.items():
+        _expect(f"`{name}` is a meta tensor (shape {list(shapes[name])}, {tail}", call)
+    # A layer on the meta device: its real inputs are on the wrong device.
+    on_meta = layer.to("meta")
+    _expect(
+        "`x` is on device cpu, expected meta (the device of the layer's parameters)",
+        lambda: on_meta(x, ei, ea, w),
+    )
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_non_tensors_are_refused_by_name_on_every_path(path: str) -> None:
+    layer, x, ei, ea, w = path_case(path)
+    _expect("`x` must be a torch.Tensor, got ndarray", lambda: layer(x.numpy(), ei), TypeError)
+    _expect(
+        "`edge_weight` must be a torch.Tensor, got list",
+        lambda: layer(x, ei, ea, w.tolist()),
+        TypeError,
+    )
+    _expect(
+        "`edge_attr` must be a torch.Tensor, got list", lambda: layer(x, ei, ea.tolist()), TypeError
+    )
+
+
+def test_bipartite_and_adjacency_inputs_name_their_part() -> None:
+    bip = SparseGATv2((4, 5), 3)
+    x_src, x_dst, ei = torch.randn(6, 4), torch.randn(3, 5), torch.tensor([[0, 5], [1, 2]])
+    bip((x_src, x_dst), ei)
+    why = "expected torch.float32 (the dtype of the layer's parameters)"
+    _expect(f"`x[0]` has dtype torch.float64, {why}", lambda: bip((x_src.double(), x_dst), ei))
+    _expect(f"`x[1]` has dtype torch.float16, {why}", lambda: bip((x_src, x_dst.half()), ei))
+    layer = SparseGATv2(4, 3)
+    adj = to_torch_coo_tensor(complete_edges([5]), size=(5, 5))
+    _expect(f"`x` has dtype torch.float64, {why}", lambda: layer(torch.randn(5, 4).double(), adj))
+
+
+def test_autocast_dtype_is_accepted() -> None:
+    """Under autocast the layer gets the previous op's lower-precision output."""
+    layer, x, ei, ea, w = path_case("dense")
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        h = torch.nn.functional.linear(x, torch.eye(4))
+        assert h.dtype == torch.bfloat16
+        out = layer(h, ei, ea, w)
+    assert layer.last_path == "dense" and bool(torch.isfinite(out).all())
+    _expect(
+        "`x` has dtype torch.bfloat16, expected torch.float32 (the dtype of the layer's "
+        "parameters)",
+        lambda: layer(h, ei, ea, w),
+    )
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device (CUDA)")
+@pytest.mark.parametrize("path", PATHS)
+def test_wrong_devices_are_refused_by_name_on_every_path(path: str) -> None:
+    layer, x, ei, ea, w = path_case(path)
+    gpu = torch.device("cuda", torch.cuda.current_device())
+    why = "expected cpu (the device of the layer's parameters)"
+    _expect(f"`x` is on device {gpu}, {why}", lambda: layer(x.to(gpu), ei, ea, w))
+    _expect(f"`edge_index` is on device {gpu}, {why}", lambda: layer(x, ei.to(gpu), ea, w))
+    _expect(f"`edge_attr` is on device {gpu}, {why}", lambda: layer(x, ei, ea.to(gpu), w))
+    _expect(f"`edge_weight` is on device {gpu}, {why}", lambda: layer(x, ei, ea, w.to(gpu)))
+    on_gpu = layer.to(gpu)
+    gpu_why = f"expected {gpu} (the device of the layer's parameters)"
+    _expect(
+        f"`edge_weight` is on device cpu, {gpu_why}",
+        lambda: on_gpu(x.to(gpu), ei.to(gpu), ea.to(gpu), w),
+    )
