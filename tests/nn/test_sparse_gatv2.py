@@ -963,7 +963,9 @@ def test_repr() -> None:
     assert "fast_path=False" in repr(SparseGATv2(3, 2, fast_path=False))
 
 
-def test_layout_detected_once_per_edge_index_content_and_again_after_a_change(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+@pytest.fixture()
+def detections(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """The node counts of every fully connected layout detection, from an empty cache."""
     import sir_pyg.nn.sparse_gatv2 as module
 
     calls: list[int] = []
@@ -974,6 +976,13 @@ def test_layout_detected_once_per_edge_index_content_and_again_after_a_change(mo
 
     monkeypatch.setattr(module, "fully_connected_layout", counting)
     monkeypatch.setattr(module, "_LAST_LAYOUT", [None])
+    return calls
+
+
+def test_layout_detected_once_per_edge_index_content_and_again_after_a_change(
+    detections: list[int],
+) -> None:
+    calls = detections
     torch.manual_seed(0)
     layers = [SparseGATv2(8, 8, heads=2, **DENSE_ANY_SIZE) for _ in range(2)]
     x = torch.randn(6, 8)
@@ -1060,17 +1069,8 @@ def test_default_rule_on_the_encoders_width() -> None:
         assert layer.last_path == path, sizes
 
 
-def test_batches_refused_by_size_skip_the_detection(monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    import sir_pyg.nn.sparse_gatv2 as module
-
-    calls: list[int] = []
-
-    def counting(edge_index: Tensor, num_nodes: int, bucket_multiple: int = 4) -> Any:
-        calls.append(num_nodes)
-        return fully_connected_layout(edge_index, num_nodes, bucket_multiple)
-
-    monkeypatch.setattr(module, "fully_connected_layout", counting)
-    monkeypatch.setattr(module, "_LAST_LAYOUT", [None])
+def test_batches_refused_by_size_skip_the_detection(detections: list[int]) -> None:
+    calls = detections
     ei, x = complete_edges([8]), torch.randn(8, 4)
     SparseGATv2(4, 1, dense_min_elements=65)(x, ei)  # 64 pairs * 1 element
     SparseGATv2(4, 1, dense_min_elements=0, dense_max_nodes=7)(x, ei)  # 7 edges per node
