@@ -92,18 +92,25 @@ class _FusedLogits(torch.autograd.Function):
             s = _preactivation(xr, xl, s_c, d_c, a, w_edge)
             g = grad[e0:e1]
             if d_att is not None:
-                d_att += torch.einsum("eh,ehc->hc", g, F.leaky_relu(s, slope))
-            ds = torch.ops.aten.leaky_relu_backward(g.unsqueeze(-1) * att, s, slope, False)
+                act = F.leaky_relu(s, slope).to(g.dtype)
+                d_att += torch.einsum("eh,ehc->hc", g, act).to(d_att.dtype)
+            ds = torch.ops.aten.leaky_relu_backward(
+                g.unsqueeze(-1) * att, s.to(att.dtype), slope, False
+            )
+            # Under autocast the projections are bfloat16 while att, attr and w_edge stay
+            # float32, and the backward runs outside autocast: accumulate in ds' dtype and
+            # cast into each gradient's own.
             if d_xr is not None:
-                d_xr.index_add_(0, d_c, ds)
+                d_xr.index_add_(0, d_c, ds.to(d_xr.dtype))
             if d_xl is not None:
-                d_xl.index_add_(0, s_c, ds)
+                d_xl.index_add_(0, s_c, ds.to(d_xl.dtype))
             if a is not None and w_edge is not None:
                 flat = ds.reshape(e1 - e0, -1)
                 if d_w is not None:
-                    d_w += (a.t() @ flat).view_as(w_edge)
+                    d_w += (a.t().to(flat.dtype) @ flat).view_as(w_edge).to(d_w.dtype)
                 if d_attr is not None:
-                    d_attr[e0:e1] = flat @ w_edge.reshape(a.size(1), -1).t()
+                    w = w_edge.reshape(a.size(1), -1).t().to(flat.dtype)
+                    d_attr[e0:e1] = (flat @ w).to(d_attr.dtype)
         return d_xr, d_xl, d_attr, d_w, d_att, None, None, None, None
 
 
@@ -139,9 +146,11 @@ class _FusedAggregate(torch.autograd.Function):
             s_c, d_c = src[e0:e1], dst[e0:e1]
             g = grad.index_select(0, d_c)  # [E_c, H, C]
             if d_alpha is not None:
-                d_alpha[e0:e1] = torch.einsum("ehc,ehc->eh", g, xl.index_select(0, s_c))
+                x_src = xl.index_select(0, s_c).to(g.dtype)
+                d_alpha[e0:e1] = torch.einsum("ehc,ehc->eh", g, x_src)
             if d_xl is not None:
-                d_xl.index_add_(0, s_c, g.mul_(alpha[e0:e1].unsqueeze(-1)))
+                msg = g.mul_(alpha[e0:e1].unsqueeze(-1).to(g.dtype))  # g: a fresh gather
+                d_xl.index_add_(0, s_c, msg.to(d_xl.dtype))
         return d_alpha, d_xl, None, None, None, None
 
 

@@ -232,7 +232,11 @@ def test_gradients_match_gatv2conv(graph: str) -> None:
 
 @pytest.mark.parametrize("fill", ["mean", "add", "max", "min", "mul", 0.5, "tensor"], ids=str)
 @pytest.mark.parametrize("add_loops", [True, False])
-def test_input_self_loops_are_masked_not_removed(fill: Any, add_loops: bool) -> None:
+def test_input_self_loops_are_masked_and_the_returned_attention_is_gatv2convs(
+    fill: Any, add_loops: bool
+) -> None:
+    """Input self loops are masked inside the layer (static shapes), and the attention it
+    returns is GATv2Conv's: those loops removed, one added per node, same coefficients."""
     gen = torch.Generator().manual_seed(2)
     for edge_dim, heads in [(None, 1), (2, 3)]:
         ref, layer = make_pair(
@@ -244,27 +248,16 @@ def test_input_self_loops_are_masked_not_removed(fill: Any, add_loops: bool) -> 
         ei = torch.cat([ei, torch.tensor([[0, 3, 3, 5], [0, 3, 3, 5]])], dim=1)  # dup loop too
         ei = ei[:, torch.randperm(ei.size(1), generator=gen)]
         is_loop = ei[0] == ei[1]
-        E = ei.size(1)
         x = torch.randn(num_nodes, 4, generator=gen)
-        ea = torch.randn(E, edge_dim, generator=gen) if edge_dim else None
+        ea = torch.randn(ei.size(1), edge_dim, generator=gen) if edge_dim else None
         want, (want_ei, want_alpha) = ref(x, ei, ea, return_attention_weights=True)
         got, (got_ei, got_alpha) = layer(x, ei, ea, return_attention_weights=True)
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
-        if not add_loops:  # GATv2Conv keeps input loops as ordinary edges: so does the layer
-            assert torch.equal(got_ei, want_ei)
-            torch.testing.assert_close(got_alpha, want_alpha, atol=1e-5, rtol=1e-5)
-            continue
-        # Input loops stay in the returned edge_index (shapes are static) with alpha 0 ...
-        assert torch.equal(got_ei, torch.cat([ei, loops(num_nodes)], dim=1))
-        assert got_alpha.shape == (E + num_nodes, heads)
-        assert bool((got_alpha[:E][is_loop] == 0).all())
-        # ... while GATv2Conv removed them; every other coefficient is the same.
-        kept = ei[:, ~is_loop]
-        assert torch.equal(want_ei, torch.cat([kept, loops(num_nodes)], dim=1))
-        torch.testing.assert_close(
-            got_alpha[:E][~is_loop], want_alpha[: kept.size(1)], atol=1e-5, rtol=1e-5
-        )
-        torch.testing.assert_close(got_alpha[E:], want_alpha[kept.size(1) :], atol=1e-5, rtol=1e-5)
+        assert torch.equal(got_ei, want_ei)
+        torch.testing.assert_close(got_alpha, want_alpha, atol=1e-5, rtol=1e-5)
+        if add_loops:
+            kept = ei[:, ~is_loop]
+            assert torch.equal(got_ei, torch.cat([kept, loops(num_nodes)], dim=1))
 
 
 @pytest.mark.parametrize("fill", ["mean", "max", "mul", 0.5, "tensor"], ids=str)
@@ -1288,3 +1281,28 @@ def test_wrong_devices_are_refused_by_name_on_every_path(path: str) -> None:
         f"`edge_weight` is on device cpu, {gpu_why}",
         lambda: on_gpu(x.to(gpu), ei.to(gpu), ea.to(gpu), w),
     )
+
+
+@pytest.mark.parametrize("edge_dim", [None, 3])
+def test_sparse_path_trains_under_bfloat16_autocast(edge_dim: int | None) -> None:
+    """Lightning's ``bf16-mixed``: bfloat16 projections, float32 attention parameters; the
+    fused backward accumulates each gradient in its own dtype."""
+    torch.manual_seed(0)
+    layer = SparseGATv2(8, 4, heads=2, edge_dim=edge_dim)
+    x = torch.randn(12, 8)
+    edge_index = torch.randint(0, 12, (2, 40))
+    attr = None if edge_dim is None else torch.randn(40, edge_dim)
+    weight = torch.rand(40)
+    want = layer(x, edge_index, edge_weight=weight, edge_attr=attr)
+    want.square().sum().backward()
+    ref = {n: p.grad.clone() for n, p in layer.named_parameters()}
+    layer.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = layer(x, edge_index, edge_weight=weight, edge_attr=attr)
+    assert layer.last_path == "sparse"
+    out.float().square().sum().backward()
+    torch.testing.assert_close(out.float(), want, atol=0.1, rtol=0.05)
+    for name, p in layer.named_parameters():
+        assert p.grad is not None and p.grad.dtype == p.dtype, name
+        scale = ref[name].abs().max().clamp_min(1e-3)
+        assert (p.grad - ref[name]).abs().max() <= 0.1 * scale + 1e-2, name
