@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 from torch_geometric.nn import GATv2Conv, MessagePassing
+from torch_geometric.nn.dense.linear import is_uninitialized_parameter
 from torch_geometric.typing import SparseTensor, torch_sparse
 from torch_geometric.utils import add_self_loops, is_torch_sparse_tensor, remove_self_loops, scatter
 from torch_geometric.utils.sparse import set_sparse_value
@@ -27,6 +28,21 @@ from sir_pyg.nn.fully_connected import DenseBucket, FullyConnectedLayout, fully_
 from sir_pyg.nn.fused_gatv2 import fused_gatv2_aggregate, fused_gatv2_logits
 
 _REDUCE_FILLS = ("add", "sum", "mean", "min", "max", "mul")
+
+#: MessagePassing's hook registries (PyG internals): a hook in any of them sends the layer
+#: down PyG's own propagate. A test fails if a PyG release adds, renames or drops one.
+PYG_HOOK_DICTS = (
+    "_propagate_forward_pre_hooks",
+    "_propagate_forward_hooks",
+    "_message_forward_pre_hooks",
+    "_message_forward_hooks",
+    "_aggregate_forward_pre_hooks",
+    "_aggregate_forward_hooks",
+    "_message_and_aggregate_forward_pre_hooks",
+    "_message_and_aggregate_forward_hooks",
+    "_edge_update_forward_pre_hooks",
+    "_edge_update_forward_hooks",
+)
 
 # Defaults of the rule that picks the dense path for a fully connected batch: the crossover
 # against the sparse path measured by benchmarks/bench_dense_crossover.py (forward +
@@ -79,8 +95,26 @@ class SparseGATv2(GATv2Conv):
     :class:`~torch_geometric.nn.conv.GATv2Conv` computes, with the same parameters, so
     ``SparseGATv2(...).load_state_dict(GATv2Conv(...).state_dict())`` works.
     Self loops already in the input are masked out (weight 0) instead of being removed,
-    which keeps shapes static for :func:`torch.compile`; they stay in the returned
-    attention with coefficient 0.
+    which keeps shapes static for :func:`torch.compile`.
+
+    **Returned attention** (:obj:`return_attention_weights=True`) is what GATv2Conv returns
+    for the same input: on ``edge_index`` input the edge list is the input's edges with its
+    self loops removed, followed by one self loop per node (none added with
+    ``add_self_loops=False``, where input self loops are ordinary edges, as in GATv2Conv);
+    on a torch sparse adjacency, the sparse adjacency of the coefficients and the
+    coefficients, and on a ``SparseTensor`` one ``SparseTensor``, as GATv2Conv returns them.
+    With :obj:`edge_weight`, the edge list is the same (zero-weight edges stay in it) and
+    each coefficient is the effective :math:`w_{j,i}\alpha_{i,j}` that multiplies the
+    message: :math:`\alpha` is the softmax over the positive-weight edges and the self
+    loop, so zero-weight edges get exactly 0 and, with weights in :math:`\{0, 1\}`, the
+    coefficients are GATv2Conv's on the positive-weight subgraph. While
+    :func:`torch.compile` traces, the list keeps its static length instead: input self
+    loops stay in place with coefficient 0 (equal to the above for inputs without self
+    loops).
+
+    **Lazy sizes** (``in_channels=-1``, ``(-1, -1)``, ``edge_dim=-1``) are materialised by
+    the first call on every path, as in GATv2Conv (also inside
+    :func:`~torch_geometric.nn.to_hetero` models and under PyG's explainers).
 
     **Paths** (:attr:`last_path` records which one ran; all agree to 1e-5 in values and
     gradients):
@@ -150,9 +184,11 @@ class SparseGATv2(GATv2Conv):
           *(optional, non-negative)*
         - **output:** node features :math:`(|\mathcal{V}|, H \cdot F_{out})` (or
           :math:`F_{out}` without concat); with :obj:`return_attention_weights`, also
-          ``(edge_index, alpha)`` of shapes :math:`(2, |\mathcal{E}| + |\mathcal{V}|)` and
-          :math:`(|\mathcal{E}| + |\mathcal{V}|, H)`, where :obj:`alpha` is the effective
-          coefficient :math:`w_{j,i}\alpha_{i,j}` that multiplies each message.
+          ``(edge_index, alpha)`` of shapes :math:`(2, |\mathcal{E}'| + |\mathcal{V}|)` and
+          :math:`(|\mathcal{E}'| + |\mathcal{V}|, H)`, :math:`\mathcal{E}'` the input
+          edges without self loops (GATv2Conv's; "Returned attention" above), where
+          :obj:`alpha` is the effective coefficient :math:`w_{j,i}\alpha_{i,j}` that
+          multiplies each message.
     """
 
     # GATv2Conv's generated (jinja) methods are specialised to its own signatures; start
@@ -216,6 +252,9 @@ class SparseGATv2(GATv2Conv):
         self.dense_max_nodes = dense_max_nodes
         #: Which path the last forward call took: ``"dense"``, ``"sparse"`` or ``"pyg"``.
         self.last_path: str = ""
+        # Self loops appended to `edge_index` in the last message-passing call (None for a
+        # sparse adjacency): how `explain_message` extends an explainer's edge mask.
+        self._explain_added_loops: int | None = None
 
     # ------------------------------------------------------------------------------------
     def forward(
@@ -246,6 +285,7 @@ class SparseGATv2(GATv2Conv):
                 )
             self._check_features(x)
             self.last_path = "pyg"
+            self._explain_added_loops = None
             return self._adjacency_forward(x, edge_index, edge_attr, return_attention_weights)
 
         self._check_inputs(x, edge_index, edge_attr, edge_weight)
@@ -254,6 +294,8 @@ class SparseGATv2(GATv2Conv):
 
         if edge_attr is not None and edge_attr.dim() == 1:
             edge_attr = edge_attr.view(-1, 1)
+        if edge_attr is not None:
+            self._materialize_lin_edge(edge_attr)
 
         message_passing = self._needs_message_passing()
         layout: FullyConnectedLayout | None = None
@@ -272,6 +314,7 @@ class SparseGATv2(GATv2Conv):
             )
             if message_passing:
                 self.last_path = "message_passing"
+                self._explain_added_loops = full_index.size(1) - edge_index.size(1)
                 # edge_updater_type: (x: PairTensor, edge_attr: OptTensor, edge_weight: OptTensor, keep: Tensor)  # noqa: E501
                 alpha = self.edge_updater(
                     full_index,
@@ -294,8 +337,55 @@ class SparseGATv2(GATv2Conv):
             out = out + self.bias
         if return_attention_weights:
             assert alpha is not None
-            return out, (full_index, alpha)
+            return out, self._gatv2_attention(edge_index, full_index, alpha)
         return out
+
+    def _gatv2_attention(
+        self, edge_index: Tensor, full_index: Tensor, alpha: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """``(edge_index, alpha)`` as GATv2Conv returns them: the input self loops, which
+        the layer masks (coefficient 0) rather than removes, are dropped, so the list is the
+        input's edges without self loops followed by one self loop per node. Not while
+        :func:`torch.compile` traces: there the list keeps its static length (input self
+        loops stay in place, with coefficient 0)."""
+        if not self.add_self_loops or tracing():
+            return full_index, alpha
+        num_edges = edge_index.size(1)
+        not_loop = edge_index[0] != edge_index[1]
+        if bool(not_loop.all()):
+            return full_index, alpha
+        keep = torch.cat([not_loop, not_loop.new_ones(full_index.size(1) - num_edges)])
+        return full_index[:, keep], alpha[keep]
+
+    def _materialize_lin_edge(self, edge_attr: Tensor) -> None:
+        """With ``edge_dim=-1``, give :attr:`lin_edge` its size from ``edge_attr`` (the
+        fused and dense kernels read its weight directly, not through its forward, which is
+        where PyG's lazy :class:`~torch_geometric.nn.dense.Linear` materialises)."""
+        lin = self.lin_edge
+        if lin is not None and is_uninitialized_parameter(lin.weight):
+            lin(edge_attr[:0])  # the lazy pre-hook sizes and initialises the weight
+
+    def explain_message(self, inputs: Tensor, dim_size: int | None) -> Tensor:
+        """PyG's edge-mask step of explain mode, for this layer's edge layout.
+
+        On ``edge_index`` input the messages are the input edges, input self loops included
+        (masked), followed by the added self loops; so the explainer's mask, one entry per
+        input edge, is extended by ones for the added loops (PyG's own version drops the
+        input self loops first, as GATv2Conv removes them). Input self loops carry no
+        message here, so their mask entries get no gradient, as in GATv2Conv.
+        """
+        edge_mask = self._edge_mask
+        added = self._explain_added_loops
+        num_messages = inputs.size(self.node_dim)
+        if edge_mask is None or added is None or num_messages != edge_mask.size(0) + added:
+            return super().explain_message(inputs, dim_size)
+        if self._apply_sigmoid:
+            edge_mask = edge_mask.sigmoid()
+        if added:
+            edge_mask = torch.cat([edge_mask, edge_mask.new_ones(added)])
+        size = [1] * inputs.dim()
+        size[self.node_dim] = -1
+        return inputs * edge_mask.view(size)
 
     # ------------------------------------------------------------------------------------
     def _dense_layout(self, edge_index: Tensor, num_nodes: int) -> FullyConnectedLayout | None:
@@ -329,14 +419,7 @@ class SparseGATv2(GATv2Conv):
             tracing()
             or self.explain
             or self.decomposed_layers > 1
-            or self._propagate_forward_pre_hooks
-            or self._propagate_forward_hooks
-            or self._message_forward_pre_hooks
-            or self._message_forward_hooks
-            or self._aggregate_forward_pre_hooks
-            or self._aggregate_forward_hooks
-            or self._edge_update_forward_pre_hooks
-            or self._edge_update_forward_hooks
+            or any(getattr(self, name) for name in PYG_HOOK_DICTS)
         )
 
     def _fused_alpha(
@@ -698,10 +781,24 @@ class SparseGATv2(GATv2Conv):
         return out, alpha
 
     def __repr__(self) -> str:
+        """PyG's convention, as GATv2Conv: ``SparseGATv2(8, 32, heads=2)``; settings that
+        differ from their defaults follow (``..., edge_dim=1, residual=True``)."""
+        defaults = {
+            "concat": True,
+            "add_self_loops": True,
+            "edge_dim": None,
+            "share_weights": False,
+            "residual": False,
+            "fast_path": True,
+        }
+        extra = "".join(
+            f", {name}={getattr(self, name)!r}"
+            for name, default in defaults.items()
+            if getattr(self, name) != default
+        )
         return (
             f"{self.__class__.__name__}({self.in_channels}, {self.out_channels}, "
-            f"heads={self.heads}, concat={self.concat}, edge_dim={self.edge_dim}, "
-            f"residual={self.residual}, fast_path={self.fast_path})"
+            f"heads={self.heads}{extra})"
         )
 
 
