@@ -90,9 +90,7 @@ def test_fit_then_checkpoint_gives_identical_actions(dm, tmp_path: Path) -> None
     state = torch.load(ckpt, weights_only=True)
     state["hyper_parameters"]["graph"] = WritesAFile(marker)
     torch.save(state, evil)
-    with pytest.raises(
-        UntrustedFileError, match=r"checkpoint .*evil.ckpt.*trust_checkpoint"
-    ):
+    with pytest.raises(UntrustedFileError, match=r"checkpoint .*evil.ckpt.*trust_checkpoint"):
         load_agent(str(evil))
     assert not marker.exists()
     # The module also loads with Lightning's own loader, weights_only (plain hparams).
