@@ -53,6 +53,7 @@ import torch
 from _machine import machine_info
 
 import sir_pyg.nn.sparse_gatv2 as sparse_gatv2
+from sir_pyg.data.scene_graph import fully_connected_edge_index
 from sir_pyg.nn import SparseGATv2
 from sir_pyg.nn.fully_connected import fully_connected_layout
 
@@ -110,14 +111,8 @@ def peak_growth_mb(fn: Callable[[], None]) -> tuple[float, str]:
 # -- workloads ---------------------------------------------------------------------------
 def complete_edges(sizes: list[int]) -> torch.Tensor:
     """Block-diagonal complete digraphs without self loops, in PyG's batch layout."""
-    parts, offset = [], 0
-    for n in sizes:
-        idx = torch.arange(offset, offset + n)
-        src, dst = torch.meshgrid(idx, idx, indexing="ij")
-        off = src != dst
-        parts.append(torch.stack([src[off], dst[off]]))
-        offset += n
-    return torch.cat(parts, dim=1)
+    offsets = torch.tensor([0, *sizes]).cumsum(0).tolist()
+    return torch.cat([fully_connected_edge_index(n) + off for n, off in zip(sizes, offsets)], 1)
 
 
 def make_layers(config: str, **kwargs: Any) -> torch.nn.ModuleList:

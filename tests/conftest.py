@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from sir_pyg.data.hdf5 import DemoWriter
 from sir_pyg.data.observation import Observation
@@ -26,6 +27,22 @@ class WritesAFile:
 
     def __reduce__(self):  # type: ignore[no-untyped-def]
         return (Path.touch, (self.marker,))
+
+
+def complete_edges(sizes: list[int], gen: torch.Generator | None = None) -> torch.Tensor:
+    """Block-diagonal complete digraphs without self loops (PyG's batch layout), shuffled
+    when ``gen`` is given."""
+    parts, offset = [], 0
+    for size in sizes:
+        idx = torch.arange(offset, offset + size)
+        src, dst = torch.meshgrid(idx, idx, indexing="ij")
+        off_diag = src != dst
+        parts.append(torch.stack([src[off_diag], dst[off_diag]]))
+        offset += size
+    edge_index = torch.cat(parts, dim=1) if parts else torch.empty(2, 0, dtype=torch.long)
+    if gen is not None:
+        edge_index = edge_index[:, torch.randperm(edge_index.size(1), generator=gen)]
+    return edge_index
 
 
 def tiny_observation(seed: int, t: int, instruction: str = "lift the cube") -> Observation:

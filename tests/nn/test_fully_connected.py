@@ -6,25 +6,11 @@ import math
 
 import pytest
 import torch
+from conftest import complete_edges
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sir_pyg.nn.fully_connected import FullyConnectedLayout, fully_connected_layout
-
-
-def complete_edges(sizes: list[int], gen: torch.Generator | None = None) -> torch.Tensor:
-    """Block-diagonal edge_index of complete digraphs (no self loops), shuffled if `gen`."""
-    parts, offset = [], 0
-    for size in sizes:
-        idx = torch.arange(offset, offset + size)
-        src, dst = torch.meshgrid(idx, idx, indexing="ij")
-        off_diag = src != dst
-        parts.append(torch.stack([src[off_diag], dst[off_diag]]))
-        offset += size
-    edge_index = torch.cat(parts, dim=1) if parts else torch.empty(2, 0, dtype=torch.long)
-    if gen is not None:
-        edge_index = edge_index[:, torch.randperm(edge_index.size(1), generator=gen)]
-    return edge_index
 
 
 def check_layout(

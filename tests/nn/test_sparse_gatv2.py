@@ -13,6 +13,7 @@ from typing import Any
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import complete_edges
 from torch import Tensor
 from torch_geometric.nn import GATv2Conv
 from torch_geometric.utils import to_torch_coo_tensor, to_torch_csr_tensor
@@ -43,21 +44,6 @@ def fill_arg(fill: Any, edge_dim: int | None) -> Any:
     if fill != "tensor":
         return fill
     return torch.randn(edge_dim) if edge_dim is not None else torch.tensor(0.7)
-
-
-def complete_edges(sizes: list[int], gen: torch.Generator | None = None) -> Tensor:
-    """Block-diagonal complete digraphs without self loops (PyG batch layout), shuffled."""
-    parts, offset = [], 0
-    for size in sizes:
-        idx = torch.arange(offset, offset + size)
-        src, dst = torch.meshgrid(idx, idx, indexing="ij")
-        off_diag = src != dst
-        parts.append(torch.stack([src[off_diag], dst[off_diag]]))
-        offset += size
-    edge_index = torch.cat(parts, dim=1)
-    if gen is not None:
-        edge_index = edge_index[:, torch.randperm(edge_index.size(1), generator=gen)]
-    return edge_index
 
 
 def random_graph(

@@ -18,6 +18,7 @@ from typing import Any
 
 import pytest
 import torch
+from conftest import complete_edges
 from torch import Tensor
 from torch_geometric.data import Batch, Data
 from torch_geometric.nn import GATv2Conv, MessagePassing, to_hetero
@@ -41,18 +42,6 @@ def _seed() -> Iterator[None]:
 # ----------------------------------------------------------------------------------------
 # Helpers
 # ----------------------------------------------------------------------------------------
-def complete_edges(sizes: list[int]) -> Tensor:
-    """Block-diagonal complete digraphs without self loops (PyG batch layout)."""
-    parts, offset = [], 0
-    for size in sizes:
-        idx = torch.arange(offset, offset + size)
-        src, dst = torch.meshgrid(idx, idx, indexing="ij")
-        off_diag = src != dst
-        parts.append(torch.stack([src[off_diag], dst[off_diag]]))
-        offset += size
-    return torch.cat(parts, dim=1)
-
-
 def random_edges(gen: torch.Generator, num_src: int, num_dst: int, num_edges: int) -> Tensor:
     """Random edges with duplicates and (for square inputs) self loops, never complete."""
     ei = torch.stack(
