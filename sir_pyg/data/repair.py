@@ -27,11 +27,13 @@ import h5py
 
 from sir_pyg import constants as c
 from sir_pyg.data.hdf5 import (
+    _SUFFIXES,
     ATTR_NUM_SAMPLES,
     ATTR_TOTAL,
     LIBVER,
     DemoFileError,
     DemoReader,
+    _first_line,
     _sorted_demo_keys,
 )
 from sir_pyg.data.observation import ObservationError
@@ -39,12 +41,7 @@ from sir_pyg.data.observation import ObservationError
 __all__ = ["RepairReport", "repair_demo_file", "stored_end_of_file"]
 
 _SIGNATURE = b"\x89HDF\r\n\x1a\n"
-_SCENE_GRAPH_SUFFIXES = (
-    c.OBS_DEPTH_SUFFIX,
-    c.OBS_SEGMENTATION_SUFFIX,
-    c.OBS_INTRINSICS_SUFFIX,
-    c.OBS_EXTRINSICS_SUFFIX,
-)
+_SCENE_GRAPH_SUFFIXES = tuple(suffix for name, suffix in _SUFFIXES.items() if name != "rgb")
 
 
 def stored_end_of_file(path: str | os.PathLike[str]) -> int | None:
@@ -119,7 +116,7 @@ def _check_demo(reader: DemoReader, key: str) -> None:
         try:
             group[name][()]
         except (OSError, RuntimeError, KeyError) as err:
-            raise DemoFileError(f"'{name}' cannot be read: {str(err).splitlines()[0]}") from err
+            raise DemoFileError(f"'{name}' cannot be read: {_first_line(err)}") from err
     reader.episode_meta(key)
     reader.actions(key)
     if c.HDF5_STATES in group:

@@ -215,11 +215,6 @@ def _samples_from_worker(payload: bytes) -> list[tuple[int, dict[str, Data]]]:
     ]
 
 
-def _demo_order(key: str) -> tuple[int, str]:
-    digits = key.rsplit("_", 1)[-1]
-    return (int(digits) if digits.isdigit() else -1, key)
-
-
 class DemoWindowDataset(Dataset):
     """Scene-graph training windows of a demo HDF5 file, processed once and cached.
 
@@ -323,8 +318,9 @@ class DemoWindowDataset(Dataset):
         with DemoReader(self.path) as reader:
             if not reader.demo_keys:
                 raise ValueError(f"{self.path}: the file has no demo")
+            all_demos = reader.demo_keys
             demos, metas, lengths = [], [], []
-            for d in reader.demo_keys:
+            for d in all_demos:
                 try:
                     meta, T = reader.episode_meta(d), reader.num_steps(d)
                     reader.actions(d)  # dtype, shape and finiteness, before any graph work
@@ -373,7 +369,7 @@ class DemoWindowDataset(Dataset):
             "demo_of_sample": torch.tensor(demo_of, dtype=torch.long),
             "step": torch.tensor(steps, dtype=torch.long),
             "storage": storage,
-            "skipped": {d: skipped[d] for d in sorted(skipped, key=_demo_order)},
+            "skipped": {d: skipped[d] for d in all_demos if d in skipped},  # file order
         }
 
     def _build(

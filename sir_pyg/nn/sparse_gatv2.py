@@ -516,9 +516,9 @@ class SparseGATv2(GATv2Conv):
             return out, (set_sparse_value(adj, alpha), alpha)
         return out
 
-    def _check_features(self, x: Tensor | tuple[Tensor, Tensor | None]) -> None:
+    def _check_features(self, x: Tensor | tuple[Tensor, Tensor | None]) -> tuple[torch.dtype, ...]:
         """Type, meta, device and dtype checks of the node features (named ``x``, or
-        ``x[0]``/``x[1]`` for a bipartite pair)."""
+        ``x[0]``/``x[1]`` for a bipartite pair); returns the dtypes inputs may have."""
         if isinstance(x, (tuple, list)):
             if len(x) != 2:
                 raise ValueError(f"`x` must be a tensor or a (source, target) pair, got {len(x)}")
@@ -533,6 +533,7 @@ class SparseGATv2(GATv2Conv):
             check_not_meta(name, t)
             check_device(name, t, device, "the device of the layer's parameters")
             check_dtype(name, t, allowed, "the dtype of the layer's parameters")
+        return allowed
 
     def _check_inputs(
         self,
@@ -543,9 +544,8 @@ class SparseGATv2(GATv2Conv):
     ) -> None:
         # Type, meta, device and dtype first: every path then refuses the same inputs with
         # the same message, before any check reads values.
-        self._check_features(x)
-        dtype, device = self.att.dtype, self.att.device
-        allowed = allowed_dtypes(dtype, device)
+        allowed = self._check_features(x)
+        device = self.att.device
         where = "the device of the layer's parameters"
         check_tensor("edge_index", edge_index)
         check_not_meta("edge_index", edge_index)

@@ -230,16 +230,22 @@ def test_build_workers_build_the_same_cache(tmp_path: Path) -> None:
         _assert_same_samples(here, pooled, exact)
 
 
-@pytest.mark.parametrize("workers", [0, 1])
-def test_bad_frame_names_file_demo_and_step(tmp_path: Path, workers: int) -> None:
-    path = tmp_path / "demos.hdf5"
+def write_with_blank_frame(path: Path, num_demos: int, blank_demo: int) -> Path:
+    """Demos of 4 steps whose actions are the demo's index; in ``blank_demo`` nothing is
+    visible at step 3, so the transform refuses that frame."""
     with DemoWriter(path) as writer:
-        for demo in range(3):
+        for demo in range(num_demos):
             steps = [synthetic_observation(seed=demo, num_objects=3, size=48) for _ in range(4)]
-            if demo == 2:  # nothing visible at step 3: no node in any view
+            if demo == blank_demo:
                 for frame in steps[3].cameras.values():
                     frame.segmentation[:] = 0
-            writer.append_demo(steps, np.zeros((4, 4), np.float32))
+            writer.append_demo(steps, np.full((4, 4), demo, np.float32))
+    return path
+
+
+@pytest.mark.parametrize("workers", [0, 1])
+def test_bad_frame_names_file_demo_and_step(tmp_path: Path, workers: int) -> None:
+    path = write_with_blank_frame(tmp_path / "demos.hdf5", num_demos=3, blank_demo=2)
     where = rf"{path} demo_2 step 3: .*no instance is visible in any of the cameras"
     with pytest.raises(ValueError, match=where):
         make(path, build_workers=workers)
@@ -248,14 +254,7 @@ def test_bad_frame_names_file_demo_and_step(tmp_path: Path, workers: int) -> Non
 
 @pytest.mark.parametrize("workers", [0, 1])
 def test_skip_bad_demos_leaves_them_out_and_lists_them(tmp_path: Path, workers: int) -> None:
-    path = tmp_path / "demos.hdf5"
-    with DemoWriter(path) as writer:
-        for demo in range(4):
-            steps = [synthetic_observation(seed=demo, num_objects=3, size=48) for _ in range(4)]
-            if demo == 1:  # nothing visible at step 3: the transform refuses the frame
-                for frame in steps[3].cameras.values():
-                    frame.segmentation[:] = 0
-            writer.append_demo(steps, np.full((4, 4), demo, np.float32))
+    path = write_with_blank_frame(tmp_path / "demos.hdf5", num_demos=4, blank_demo=1)
     with h5py.File(path, "r+") as f:  # demo_3's actions damaged after writing
         f["data/demo_3/actions"][2, 1] = np.nan
     with pytest.raises(ValueError, match=rf"{path}: demo_3 'actions' has 1 non-finite"):
