@@ -4,14 +4,14 @@ The node-feature encoders run frozen, in ``eval()`` mode, inside the scene-graph
 (dataset cache builds and every control step). Folding each BatchNorm into the convolution
 before it (:func:`torch.nn.utils.fusion.fuse_conv_bn_eval`) and storing the weights
 channels-last lets oneDNN run the convolutions without the separate normalisation passes:
-on this project's 2-core machine a ResNet8 over 16 crops of 64×64 took 13.5 ms instead of
-19–21 ms (channels-last alone, without the folding, did not help: 19.5 ms). The outputs
-equal the original module's up to float rounding (tested).
+about 1.5× faster for a ResNet8 over the 16 crops of a control step (channels-last alone,
+without the folding, gains nothing). The outputs equal the original module's up to float
+rounding (tested).
 
 On CPUs with native bfloat16 matrix units (Intel AMX-BF16 or AVX512-BF16), an inference
-copy in ``bfloat16`` (:func:`resolve_precision` ``"auto"``) is about 3× faster again: on
-this project's 2-core machine (AMX) a ResNet8 over 16 crops took 3.8 ms instead of 11.3 ms,
-with embeddings within 0.3 % (relative L2) of the float32 ones.
+copy in ``bfloat16`` (:func:`resolve_precision` ``"auto"``) is about 3× faster again (a
+ResNet8 over 16 crops on AMX), with embeddings within 0.3 % (relative L2) of the float32
+ones. Elsewhere bfloat16 is emulated and slower, so ``"auto"`` keeps float32.
 """
 
 from __future__ import annotations

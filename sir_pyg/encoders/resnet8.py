@@ -37,8 +37,8 @@ class ResNet8(nn.Module):
     (:obj:`stem_stride=2`, :obj:`stem_pool=True`) a 64×64 crop is seen at 16, 8 and 4
     pixels, as torchvision's ResNets see their input at a quarter of its size: about
     12.5 M multiply-adds per crop. Without the pool it is seen at 32, 16 and 8 pixels (the
-    CIFAR ResNet resolutions, 49 M multiply-adds, ≈ 3.4× slower on a 2-core CPU; the
-    checkpoints written before the option existed, which :meth:`from_config` rebuilds so).
+    CIFAR ResNet resolutions, 49 M multiply-adds, ≈ 3.5× slower; checkpoints whose
+    config has no ``stem_pool`` key are rebuilt so by :meth:`from_config`).
     Any crop size works (global pooling); the paper's crops are 64×64.
     BatchNorm is used throughout, so put the module in ``eval()`` mode (as
     :func:`~sir_pyg.encoders.load_encoder` does) for per-sample embeddings.

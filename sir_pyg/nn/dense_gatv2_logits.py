@@ -21,9 +21,8 @@ from torch.autograd.function import once_differentiable
 
 #: Elements of the ``[g, n, n, H, C]`` pre-activation per chunk (2 MiB of float32: a chunk
 #: and its temporaries stay near a core's L2 cache; smaller chunks pay per-chunk overhead).
-#: Forward + backward over 128 graphs of 8 nodes, 4 heads x 128 channels, 2 threads: 1.09x
-#: faster than 4 MiB chunks; for batches of 64-256 graphs of 8-32 nodes within 10 % of the
-#: best of 0.5-4 MiB.
+#: In forward + backward sweeps of 0.5-4 MiB chunks over batches of 64-256 graphs of 8-32
+#: nodes (4 heads x 128 channels) it is within 10 % of the best size at every shape.
 CHUNK_ELEMENTS = 1 << 19
 
 

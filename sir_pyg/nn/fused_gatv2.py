@@ -23,9 +23,10 @@ import torch.nn.functional as F
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
-#: ``[E_c, H, C]`` elements per chunk (2 MiB of float32, cache-sized: logits + aggregation
-#: forward + backward over 7,168 edges, 4 heads x 128 channels, 2 threads, was 1.4-1.8x
-#: faster than with 16 MiB chunks).
+#: ``[E_c, H, C]`` elements per chunk (2 MiB of float32): a chunk and its temporaries stay
+#: near a core's L2 cache. Larger chunks spill to memory (16 MiB chunks make logits +
+#: aggregation, forward + backward over 7,168 edges, 1.4-1.8x slower); smaller ones pay
+#: per-chunk overhead.
 CHUNK_ELEMENTS = 1 << 19
 
 

@@ -385,8 +385,8 @@ class SceneGraphEncoder(nn.Module):
         shapes: graphs of any size share the compiled code; one graph, as the host syncs
         happen before it, except for ``threshold``'s data-dependent node count) for the
         control step, where a batch of one or two small graphs is bound by per-op
-        overhead: about 2.5× faster on a 2-core CPU (6.4 → 2.6 ms for the two views of the
-        default job) after a one-time compilation of ≈ 30 s. Input checks and the
+        overhead, which compiling removes for the most part (``docs/benchmarks.md``,
+        "Control step"); the first call compiles. Input checks and the
         auxiliary losses stay eager; training-mode calls are not affected. The ``random``
         variant (a seeded generator) is not compiled. If compiling fails, it is compiled
         again without the C++ wrapper (where that was tried), then encoding continues

@@ -137,8 +137,11 @@ class SparseGATv2(GATv2Conv):
       zero graph breaks), while any propagate/message/aggregate/edge-update hook is
       registered (PyG's :class:`~torch_geometric.explain.algorithm.AttentionExplainer`
       reads :obj:`alpha` there), in explain mode, and with ``decomposed_layers > 1``.
+    - ``"pyg"``: :obj:`edge_index` is a ``SparseTensor`` or a torch sparse adjacency;
+      GATv2Conv's own computation for it (no edge weights).
 
-    The fused paths are first-order differentiable (no double backward).
+    The ``"dense"`` and ``"sparse"`` paths are first-order differentiable (no double
+    backward).
 
     Inputs are checked before a path is chosen, so every path refuses the same inputs with
     the same message: :obj:`x`, :obj:`edge_attr` and :obj:`edge_weight` must have the
@@ -250,7 +253,8 @@ class SparseGATv2(GATv2Conv):
         self.dense_min_elements = dense_min_elements
         self.dense_max_padding = dense_max_padding
         self.dense_max_nodes = dense_max_nodes
-        #: Which path the last forward call took: ``"dense"``, ``"sparse"`` or ``"pyg"``.
+        #: Which path the last forward call took: ``"dense"``, ``"sparse"``,
+        #: ``"message_passing"`` or ``"pyg"`` (see the class docstring).
         self.last_path: str = ""
         # Self loops appended to `edge_index` in the last message-passing call (None for a
         # sparse adjacency): how `explain_message` extends an explainer's edge mask.

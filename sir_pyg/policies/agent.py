@@ -36,7 +36,7 @@ def collate_sample(sample: dict[str, Data] | Data) -> ObsBatch:
 
 def collate_one(data: Data) -> Batch:
     """``Batch.from_data_list([data])`` without the general collate's per-attribute work
-    (about 0.8 ms per graph here, a tenth of a control step): for one graph, collating
+    (a noticeable share of a control step for one small graph): for one graph, collating
     copies each tensor (a leading dimension added where PyG's ``__cat_dim__`` is ``None``
     or the tensor is 0-d), wraps every other value in a list, and adds ``batch``/``ptr``.
     The result equals PyG's, slice and increment records included (tested); anything but
@@ -98,24 +98,24 @@ class PolicyAgent:
         compile: compile the action head's sampler and the scene-graph encoders with
             :func:`torch.compile` (:meth:`Policy.compile_for_inference`) and the
             transform's frozen node encoders
-            (:meth:`~sir_pyg.data.transforms.EncodedViewTransform.compile_encoder`): about
-            2× faster sampling, 2.5× faster graph encoding and ~1.5× faster crop features
-            on CPU after a one-time compilation at the first :meth:`plan`. On CPU each is
-            compiled with Inductor's C++ wrapper (less per-call overhead; falls back to
-            the plain settings, then to eager): 3.6 min for the default job on 2 cores
-            with an empty Inductor cache, ≈ 40 s with a warm one. For long deployments,
+            (:meth:`~sir_pyg.data.transforms.EncodedViewTransform.compile_encoder`): the
+            small ops of the sampler and the graph encoder are bound by per-op overhead,
+            which compiling removes for the most part (``docs/benchmarks.md``, "Control
+            step"). On CPU each part is compiled with Inductor's C++ wrapper (less
+            per-call overhead; falls back to the plain settings, then to eager). The
+            first :meth:`plan` compiles, which runs Inductor's code generation and a C++
+            compiler: minutes on a small CPU with an empty Inductor cache, much less with
+            a warm one (``docs/benchmarks.md``, "Compiled agent"). For long deployments,
             not short evaluations. (default: ``False``)
         policy_threads: CPU intra-op threads while the policy runs (graph encoder and
             action head), set with :func:`torch.set_num_threads` for the call and restored
             after it; the transform (the crop encoder's convolutions, which do gain from
             more threads) keeps the process's setting. The policy's ops are small (~16
-            nodes, 10 action tokens), so on CPU a second thread costs more than it saves:
-            on 2 cores, with a compiled agent, 2 threads everywhere gave p50 21.4–25.6 ms
-            and ``policy_threads=1`` 19.5 ms (spinning OpenMP threads); with
-            ``OMP_WAIT_POLICY=PASSIVE`` the head alone took 20.7 ms at 2 threads and 8.6 ms
-            at 1. The setting is process-wide while it lasts: do not run other torch work
-            in parallel threads meanwhile. ``None`` leaves the threads alone.
-            (default: ``None``)
+            nodes, 10 action tokens), so on CPU a second thread costs them more in
+            synchronisation than it saves (``docs/benchmarks.md``, "Control step", the
+            ``policy_threads=1`` row). The setting is process-wide while it lasts: do not
+            run other torch work in parallel threads meanwhile. ``None`` leaves the
+            threads alone. (default: ``None``)
     """
 
     def __init__(

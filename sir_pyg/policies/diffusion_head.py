@@ -398,15 +398,16 @@ class DiffusionHead(ActionHead):
 
     def compile_sampler(self, cpp_wrapper: bool | None = None, **options: Any) -> DiffusionHead:
         """Compile the sampler with :func:`torch.compile` (static shapes, whole graph) for
-        inference, where a small head is bound by per-op overhead. On 2 CPU cores (Zen 1,
-        1 thread, the default head) sampling took 44.6 ms eagerly, 23.7 ms compiled and
-        15.0 ms compiled with Inductor's C++ wrapper (``cpp_wrapper``: the compiled graph
-        calls its kernels from C++ instead of Python), with identical outputs. The first
-        call compiles: about 80 s on 2 cores without the wrapper and 3.5 min with it (10–15
-        s either way when Inductor's on-disk cache has the graph); new batch or condition
-        shapes compile again. Training-mode calls stay eager. If compiling with the wrapper
-        fails, the sampler is compiled without it; if that fails too (e.g. no C++
-        compiler), sampling continues eagerly; each step warns once (``RuntimeWarning``).
+        inference, where a small head is bound by per-op overhead: compiling fuses the
+        sampling loop's small ops, and Inductor's C++ wrapper (``cpp_wrapper``: the
+        compiled graph calls its kernels from C++ instead of Python) removes most of the
+        per-call overhead left, with identical outputs (``docs/benchmarks.md``, "Compiled
+        agent"). The first call compiles, which runs Inductor's code generation and a C++
+        compiler: slow with an empty Inductor cache, much faster when Inductor's on-disk
+        cache has the graph; new batch or condition shapes compile again. Training-mode
+        calls stay eager. If compiling with the wrapper fails, the sampler is compiled
+        without it; if that fails too (e.g. no C++ compiler), sampling continues eagerly;
+        each step warns once (``RuntimeWarning``).
 
         Args:
             cpp_wrapper (bool, optional): Compile with Inductor's C++ wrapper first (falling

@@ -109,10 +109,10 @@ def extract_crops_many(
     # weights / 2. Each crop only reads a window of its image around the box's square
     # (with the samples' bilinear neighbours); the windows are gathered, masked and
     # multiplied in groups of one side (multiples of 16 pixels). Pixels past the image get
-    # weight 0: black, as zero padding makes them. Measured on 2 Zen 1 cores, 32 frames
-    # of two 128 × 128 views (510 crops) per call: 2.8 ms per frame, against 7.6 ms for
+    # weight 0: black, as zero padding makes them. Reading a window per crop instead of
     # masking one whole image per object and sampling it with grid_sample (4 · S² samples
-    # per crop); one frame per call, the same (≈ 6.5 ms both).
+    # per crop) makes a batch of 32 frames of two 128 × 128 views about 2.7× cheaper per
+    # frame; one frame per call costs about the same either way.
     origin = torch.floor(centre - half - 0.5).long()  # [N, 2] (x, y) of the window
     need = torch.floor(centre + half - 0.5).long() + 2 - origin  # pixels to cover
     side = (need.amax(dim=1).clamp_min(1) + 15) // 16 * 16

@@ -15,9 +15,9 @@ class ViewNodes(dict[str, Any]):
     without its bookkeeping.
 
     The intermediate stages set a dozen fields per view and frame; on a
-    :class:`~torch_geometric.data.Data` each assignment or ``key in data`` costs
-    5–10 µs (its storage, cache and key bookkeeping), several times the work of the
-    label and box stages themselves. The graph builders turn these into ``Data``.
+    :class:`~torch_geometric.data.Data` each assignment or ``key in data`` goes through
+    its storage, attribute cache and key bookkeeping, which costs several times the work
+    of the label and box stages themselves. The graph builders turn these into ``Data``.
 
     :func:`copy.copy` gives a shallow copy of the same type (the transforms assign into
     copies and never touch their input), :meth:`clone` a deep one. :attr:`num_nodes` is
