@@ -7,8 +7,10 @@
 # (grounding_loss: bce below; the paper's L1 on the node weights: conf/variants/sir_l1.yaml),
 # two SparseGATv2 layers, crop (ResNet8, 37-d) + box node features, Split-View (one graph per
 # camera), MDT-style diffusion head.
-# On a fresh machine the data module collects the demos with the scripted experts and
-# pre-trains the crop encoder (both resumable), then builds the scene-graph cache.
+# Before fitting, the stages of sir_pyg.pipeline collect the demos with the scripted experts
+# (collect: below), pre-train the crop encoder (pretrain: below) and build the scene-graph
+# cache; each keeps what a killed run finished and does nothing when its output exists.
+# One stage on its own: python -m sir_pyg.pipeline collect|pretrain|cache -c conf/sir.yaml
 # Resume a killed run: lightning fit -c conf/sir.yaml --ckpt_path last
 # Variants stack on top: lightning fit -c conf/sir.yaml -c conf/variants/topk.yaml
 # EMA of the weights (Lightning's weight averaging):
@@ -34,8 +36,7 @@ trainer:
         every_n_epochs: 1
     # last.ckpt after every epoch, for --ckpt_path last. Not `save_last: true` above:
     # Lightning 2.6 writes that copy only when a new best is saved, so a run whose
-    # validation loss plateaus would resume from the epoch of its best (measured: epoch 13
-    # while training was in epoch 21).
+    # validation loss plateaus would resume from the epoch of its best, several epochs back.
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: null
@@ -106,16 +107,6 @@ data:
     val_fraction: 0.1
     num_workers: 0
     proprio: true
-    collect:
-      tasks: [lift]
-      demos_per_task: 20
-      workers: 2
-      noise: 0.2  # DART: executed arm actions get N(0, 0.2²), labels stay the expert's clean ones
-    pretrain:
-      max_epochs: 2
-      batch_size: 128
-      every: 10
-      crop_encoder: resnet8
     scene_graph:
       modalities: [crop, box]
       views: split
@@ -127,3 +118,14 @@ data:
       encoder_precision: auto
       min_pixels: 10
       opening: 3
+# Stages before fitting (sir_pyg.pipeline.collect, sir_pyg.pipeline.pretrain).
+collect:
+  tasks: [lift]
+  demos_per_task: 20
+  workers: 2
+  noise: 0.2  # DART: executed arm actions get N(0, 0.2²), labels stay the expert's clean ones
+pretrain:
+  max_epochs: 2
+  batch_size: 128
+  every: 10
+  crop_encoder: resnet8

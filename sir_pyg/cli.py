@@ -7,6 +7,13 @@
     lightning fit -c conf/pretrain/crop_resnet8.yaml --print_config
     python -m sir_pyg ...                               # the same without the script
 
+``fit``, ``validate`` and ``test`` with a :class:`~sir_pyg.data.datamodule.DemoDataModule`
+first run the data stages of :mod:`sir_pyg.pipeline` (each does nothing when its output
+exists): ``collect`` (when the config has a ``collect:`` section), ``pretrain`` (encoders the
+scene graphs name, with a ``pretrain:`` section) and the scene-graph cache. After ``fit``,
+the rollouts of a :class:`~sir_pyg.training.rollout_callback.RolloutEvaluation` callback
+become a report in ``<default_root_dir>/report`` (``--report false``: not).
+
 Configs name classes by import path (``class_path``/``init_args``), so every
 ``LightningModule``/``LightningDataModule`` of the package works without registration.
 When the model is a :class:`~sir_pyg.training.PolicyModule`, its dimensions
@@ -488,11 +495,93 @@ class SirCLI(LightningCLI):
                     args["out_dir"] = str(Path(root) / str(out))
 
     def add_arguments_to_parser(self, parser: Any) -> None:
+        from sir_pyg.pipeline.collect import DemoCollection
+        from sir_pyg.pipeline.pretrain import EncoderPretraining
+
+        parser.add_argument(
+            "--collect",
+            type=DemoCollection | None,
+            default=None,
+            help="collect the missing demos of data.data_path with the scripted experts "
+            "before fitting (sir_pyg.pipeline.collect)",
+        )
+        parser.add_argument(
+            "--pretrain",
+            type=EncoderPretraining | None,
+            default=None,
+            help="pre-train the missing encoders that data.scene_graph names before "
+            "fitting (sir_pyg.pipeline.pretrain)",
+        )
+        parser.add_argument(
+            "--report",
+            type=bool,
+            default=True,
+            help="after fit, build the report of the RolloutEvaluation rollouts in "
+            "<default_root_dir>/report (sir_pyg.pipeline.report)",
+        )
         if self.link_policy:
             for source, target in POLICY_LINKS:
                 parser.link_arguments(
                     f"data.{source}", f"model.init_args.{target}", apply_on="instantiate"
                 )
+
+    # --- the stages of sir_pyg.pipeline around the subcommand ---------------------------------
+
+    def _stage_settings(self, key: str) -> Any:
+        cfg = self.config_init[self.subcommand] if self.subcommand else self.config_init
+        return cfg.get(key)
+
+    def run_data_stages(self, upto: str = "cache") -> None:
+        """Collect, pre-train and build the cache (stages of :mod:`sir_pyg.pipeline`, in
+        that order, stopping after ``upto``) for the instantiated data module."""
+        from sir_pyg.data.datamodule import DemoDataModule
+        from sir_pyg.pipeline import build_cache, collect_demos, pretrain_encoders
+
+        data = getattr(self, "datamodule", None)
+        collect, pretrain = self._stage_settings("collect"), self._stage_settings("pretrain")
+        if not isinstance(data, DemoDataModule):
+            for key, value in (("collect", collect), ("pretrain", pretrain)):
+                if value is not None:
+                    raise ConfigError(
+                        key, f"needs a DemoDataModule as data, got {type(data).__name__}"
+                    )
+            return
+        if collect is not None:
+            collect_demos(data.data_path, collect, data.scene_graph.cameras, data.progress)
+        if upto == "collect":
+            return
+        pretrain_encoders(data.data_path, data.scene_graph, pretrain)
+        if upto == "pretrain":
+            return
+        build_cache(data)
+
+    def before_fit(self) -> None:
+        self.run_data_stages()
+
+    def before_validate(self) -> None:
+        self.run_data_stages()
+
+    def before_test(self) -> None:
+        self.run_data_stages()
+
+    def after_fit(self) -> None:
+        if not self._stage_settings("report") or not self.trainer.is_global_zero:
+            return
+        from sir_pyg.pipeline.report import report_rollouts
+        from sir_pyg.training.rollout_callback import RolloutEvaluation
+
+        root = Path(self.trainer.default_root_dir)
+        for cb in self.trainer.callbacks:  # type: ignore[attr-defined]
+            # The last evaluation only: every evaluation (and the untrained policy's)
+            # holds the same episode ids, which a report refuses to mix.
+            last = (
+                sorted(Path(cb.out_dir).glob("epoch_*.jsonl"))[-1:]
+                if isinstance(cb, RolloutEvaluation)
+                else []
+            )
+            if last:
+                path = report_rollouts(last, root / "report", title=f"{root.name}: {last[0].stem}")
+                print(f"report: {path}", file=sys.stderr)
 
 
 def _model_class(args: Sequence[str]) -> str | None:

@@ -66,8 +66,8 @@ REFUSED = {
         ["'minilm'", "'bogus'"],
     ),
     "unknown collection task": (
-        ["--data.init_args.collect.tasks", "[lift_purple_elephant]"],
-        "data.init_args.collect.tasks",
+        ["--collect.tasks", "[lift_purple_elephant]"],
+        "collect.tasks",
         ["'lift_purple_elephant'", "'lift'"],
     ),
     "negative loader workers": (
@@ -76,8 +76,8 @@ REFUSED = {
         [">= 0", "-1"],
     ),
     "unknown pre-training encoder": (
-        ["--data.init_args.pretrain.crop_encoder", "vgg"],
-        "data.init_args.pretrain.crop_encoder",
+        ["--pretrain.crop_encoder", "vgg"],
+        "pretrain.crop_encoder",
         ["'resnet8'", "'vgg'"],
     ),
     "trainer setting": (
@@ -104,8 +104,8 @@ def plain_argv(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
 
 @pytest.fixture
 def data_work(monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """The data module's hooks that would collect, pre-train or build the cache: a call
-    is recorded and stops the run."""
+    """The stages that would collect, pre-train or build the cache, and the data module's
+    hooks: a call is recorded and stops the run."""
     calls: list[str] = []
 
     def refuse(name: str) -> Callable[..., None]:
@@ -117,6 +117,8 @@ def data_work(monkeypatch: pytest.MonkeyPatch) -> list[str]:
 
     monkeypatch.setattr(DemoDataModule, "prepare_data", refuse("prepare_data"))
     monkeypatch.setattr(DemoDataModule, "setup", refuse("setup"))
+    for stage in ("collect_demos", "pretrain_encoders", "build_cache"):  # what the CLI calls
+        monkeypatch.setattr(f"sir_pyg.pipeline.{stage}", refuse(stage))
     return calls
 
 

@@ -9,7 +9,6 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 from torch import Tensor
 from torch.utils.data import Subset
 from torch_geometric.loader import DataLoader
@@ -27,56 +26,6 @@ SUITE_PROPRIO_DIM = 9
 
 
 @dataclass(frozen=True)
-class DemoCollection:
-    """Settings for creating (or completing) the demo file with the embedded suite's
-    scripted experts when the data module prepares its data (see
-    :func:`sir_pyg.envs.collect.collect`; resumable).
-
-    Args:
-        tasks: task ids or family names (``"lift"``) or ``"all"``.
-        demos_per_task: successful demos per task.
-        workers: rendering processes. (default: ``2``)
-        seed: base collection seed. (default: ``0``)
-        noise: std of the noise added to the executed arm actions; the stored labels are
-            the expert's clean actions (DART-style recovery data). (default: ``0.0``)
-        image_size: square image side. (default: ``128``)
-        max_steps: control steps per attempt. (default: ``200``)
-        allow_partial: train on the demos collected when some slots stay empty after every
-            attempt (said in one warning); otherwise that stops the run with an error
-            naming the file and the count. A crashed collection always stops it.
-            (default: ``False``)
-    """
-
-    tasks: tuple[str, ...] = ("lift",)
-    demos_per_task: int = 20
-    workers: int = 2
-    seed: int = 0
-    noise: float = 0.0
-    image_size: int = 128
-    max_steps: int = 200
-    allow_partial: bool = False
-
-
-@dataclass(frozen=True)
-class EncoderPretraining:
-    """How :func:`ensure_encoder` trains a missing encoder.
-
-    Args:
-        max_epochs: training epochs. (default: ``5``)
-        batch_size: objects per batch. (default: ``128``)
-        every: use every ``every``-th demo step (the paper: 10). (default: ``10``)
-        crop_encoder: ``resnet8`` or ``resnet18``. (default: ``"resnet8"``)
-        seed: training seed. (default: ``0``)
-    """
-
-    max_epochs: int = 5
-    batch_size: int = 128
-    every: int = 10
-    crop_encoder: str = "resnet8"
-    seed: int = 0
-
-
-@dataclass(frozen=True)
 class ActionStats:
     """Per-dimension action statistics of the training split (saved with the model)."""
 
@@ -87,14 +36,6 @@ class ActionStats:
 
     def to_dict(self) -> dict[str, Tensor]:
         return {"mean": self.mean, "std": self.std, "min": self.min, "max": self.max}
-
-
-def suite_tasks(names: tuple[str, ...] | list[str]) -> list[str]:
-    """Embedded-suite task ids from task ids, family names (``"lift"``) or ``"all"``
-    (:func:`sir_pyg.envs.tasks.resolve_tasks`)."""
-    from sir_pyg.envs.tasks import resolve_tasks
-
-    return resolve_tasks(names, what="data.collect.tasks")
 
 
 def split_demos(demos: list[str], val_fraction: float, seed: int) -> tuple[list[str], list[str]]:
@@ -114,6 +55,11 @@ def split_demos(demos: list[str], val_fraction: float, seed: int) -> tuple[list[
 class DemoDataModule(L.LightningDataModule):
     """Scene-graph windows of a demo HDF5 file for Lightning.
 
+    The data module reads files only: the demo file, the encoder checkpoints its
+    ``scene_graph`` names, and the scene-graph cache (built from those when missing).
+    Collecting demos and pre-training encoders are stages of their own
+    (:mod:`sir_pyg.pipeline`), which ``lightning fit`` runs before fitting.
+
     Args:
         data_path: the demo file.
         scene_graph: how observations become graphs. (default: label + box, Split-View)
@@ -126,12 +72,8 @@ class DemoDataModule(L.LightningDataModule):
         num_workers: DataLoader workers. (default: ``0``)
         seed: split seed. (default: ``0``)
         cache_dir: processed-sample cache (default: beside the data file).
-        collect: create/complete the demo file with the embedded suite when set.
-            (default: ``None``: the file must exist)
-        pretrain: train missing crop/point encoder checkpoints named by ``scene_graph``
-            from the demos when set. (default: ``None``: they must exist)
         proprio: give the model proprioception (``proprio_dim`` > 0). (default: ``False``)
-        progress: progress bars while collecting/processing. (default: ``True``)
+        progress: progress bar while building the scene-graph cache. (default: ``True``)
         build_workers: processes that build the scene-graph cache
             (:class:`~sir_pyg.data.window_dataset.DemoWindowDataset`); ``0`` builds in
             this process. (default: ``0``)
@@ -152,17 +94,15 @@ class DemoDataModule(L.LightningDataModule):
         num_workers: int = 0,
         seed: int = 0,
         cache_dir: str | None = None,
-        collect: DemoCollection | None = None,
-        pretrain: EncoderPretraining | None = None,
         proprio: bool = False,
         progress: bool = True,
         build_workers: int = 0,
         skip_bad_demos: bool = False,
     ) -> None:
         super().__init__()
-        # Every setting is checked here, when the CLI builds the data module (before any
-        # data work): prepare_data collects demos and pre-trains encoders for minutes
-        # before setup() would read val_fraction or the loaders batch_size.
+        # Every setting is checked here, when the CLI builds the data module: the stages
+        # that run before fitting (collection, pre-training, the cache) take minutes
+        # before setup() would read val_fraction or the loaders' batch_size.
         from sir_pyg.text import TEXT_ENCODERS
 
         if not str(data_path).strip():
@@ -179,42 +119,6 @@ class DemoDataModule(L.LightningDataModule):
             raise ValueError(f"data.val_fraction must be in (0, 1), got {val_fraction!r}")
         check_build_workers(num_workers, "data.num_workers")
         check_build_workers(build_workers, "data.build_workers")
-        if collect is not None:
-            from sir_pyg.envs import CAMERAS
-
-            suite_tasks(collect.tasks)  # names data.collect.tasks when one is unknown
-            for name, count in (
-                ("demos_per_task", collect.demos_per_task),
-                ("workers", collect.workers),
-                ("image_size", collect.image_size),
-                ("max_steps", collect.max_steps),
-            ):
-                if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-                    raise ValueError(f"data.collect.{name} must be an int >= 1, got {count!r}")
-            for name, value in (("seed", collect.seed), ("noise", collect.noise)):
-                if value < 0:
-                    raise ValueError(f"data.collect.{name} must be >= 0, got {value!r}")
-            cameras = (scene_graph or SceneGraphConfig()).cameras
-            if not cameras or any(cam not in CAMERAS for cam in cameras):
-                raise ValueError(
-                    f"data.scene_graph.cameras must be among {CAMERAS} to collect demos, "
-                    f"got {list(cameras)!r}"
-                )
-        if pretrain is not None:
-            from sir_pyg.pretrain.crop_autoencoder import ENCODERS
-
-            for name, count in (
-                ("max_epochs", pretrain.max_epochs),
-                ("batch_size", pretrain.batch_size),
-                ("every", pretrain.every),
-            ):
-                if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-                    raise ValueError(f"data.pretrain.{name} must be an int >= 1, got {count!r}")
-            if pretrain.crop_encoder not in ENCODERS:
-                raise ValueError(
-                    f"data.pretrain.crop_encoder must be one of {ENCODERS}, "
-                    f"got {pretrain.crop_encoder!r}"
-                )
         self.data_path = Path(data_path)
         self.scene_graph = scene_graph or SceneGraphConfig()
         self.text_encoder = text_encoder
@@ -225,8 +129,6 @@ class DemoDataModule(L.LightningDataModule):
         self.num_workers = num_workers
         self.seed = seed
         self.cache_dir = cache_dir
-        self.collect = collect
-        self.pretrain = pretrain
         self.proprio = proprio
         self.progress = progress
         self.build_workers = build_workers
@@ -237,76 +139,21 @@ class DemoDataModule(L.LightningDataModule):
         self.action_stats: ActionStats | None = None
 
     def prepare_data(self) -> None:
-        """Collect missing demos (``collect``), then pre-train missing encoders
-        (``pretrain``); both keep what an earlier, killed run finished."""
-        if self.collect is not None:
-            from sir_pyg.envs.collect import check_collection_settings, existing_slots
-
-            col = self.collect
-            check_collection_settings(self.data_path, col.noise, col.seed)
-            tasks = suite_tasks(col.tasks)
-            wanted = {(t, i) for t in tasks for i in range(col.demos_per_task)}
-            # Opening the file to continue it changes its mtime (and the scene-graph cache
-            # key): only collect when slots are missing.
-            if wanted - existing_slots(self.data_path):
-                self._collect(tasks)
+        """Check that the files exist (the stages of :mod:`sir_pyg.pipeline` make them)."""
         if not self.data_path.is_file():
             raise FileNotFoundError(
                 f"demo file {str(self.data_path)!r} does not exist; collect it with "
-                "`python -m sir_pyg.envs.collect --out ...` or set data.collect"
+                "`python -m sir_pyg.pipeline collect -c <config>` (or set `collect:` in the "
+                "config of `lightning fit`)"
             )
         sg = self.scene_graph
-        for kind, key, path, dim in (
-            ("crops", "crop_encoder", sg.crop_encoder, sg.crop_dim),
-            ("points", "point_encoder", sg.point_encoder, sg.point_dim),
-        ):
-            if path is None or not sg.uses(key) or Path(path).is_file():
-                continue
-            if self.pretrain is None:
+        for key, path in (("crop_encoder", sg.crop_encoder), ("point_encoder", sg.point_encoder)):
+            if path is not None and sg.uses(key) and not Path(path).is_file():
                 raise FileNotFoundError(
-                    f"encoder checkpoint {path!r} (scene_graph) does not exist; pre-train it "
-                    "(conf/pretrain/) or set data.pretrain"
+                    f"encoder checkpoint {path!r} (data.scene_graph.{key}) does not exist; "
+                    "pre-train it with `python -m sir_pyg.pipeline pretrain -c <config>` (or "
+                    "set `pretrain:` in the config of `lightning fit`)"
                 )
-            from sir_pyg.pretrain.ensure import ensure_encoder
-
-            rank_zero_info(f"pre-training the {kind} encoder -> {path}")
-            ensure_encoder(kind, path, self.data_path, dim, self.pretrain, list(sg.cameras))
-
-    def _collect(self, tasks: list[str]) -> None:
-        # In a process of its own, so the collection workers do not re-import this
-        # process's __main__ (the Lightning CLI): 1 GB less per worker (measured).
-        from sir_pyg.envs.collect import collect_in_subprocess
-
-        col = self.collect
-        assert col is not None
-        complete = collect_in_subprocess(
-            self.data_path,
-            tasks,
-            col.demos_per_task,
-            seed=col.seed,
-            workers=col.workers,
-            cameras=list(self.scene_graph.cameras),
-            image_size=col.image_size,
-            noise=col.noise,
-            max_steps=col.max_steps,
-            progress=self.progress,
-        )
-        if complete:
-            return
-        from sir_pyg.envs.collect import existing_slots
-
-        wanted = {(t, i) for t in tasks for i in range(col.demos_per_task)}
-        empty = len(wanted - existing_slots(self.data_path))
-        if not col.allow_partial:
-            raise RuntimeError(
-                f"{self.data_path}: {empty} of {len(wanted)} demo slots stayed empty after "
-                "every attempt (see the collection report above); set "
-                "data.collect.allow_partial=true to train on the demos collected"
-            )
-        rank_zero_warn(
-            f"{self.data_path}: {empty} of {len(wanted)} demo slots stayed empty; training on "
-            "the demos collected (data.collect.allow_partial)"
-        )
 
     def __getstate__(self) -> dict[str, Any]:
         # The Trainer of an earlier fit is not part of the data module: Lightning attaches
@@ -320,6 +167,7 @@ class DemoDataModule(L.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if self.dataset is not None:
             return
+        self.prepare_data()  # the same named errors when setup() is called on its own
         self.dataset = DemoWindowDataset(
             self.data_path,
             self.scene_graph,

@@ -1060,9 +1060,8 @@ class DemoReader:
             return []
         obs = self._obs_group(demo)
         # One contiguous slice for consecutive steps. h5py reads a strided slice of
-        # chunked data about as slowly as the whole span (measured: every 10th step of
-        # the main job's demos, 5.9 s strided vs 3.3 s step by step), so other steps are
-        # read row by row.
+        # chunked data about as slowly as the whole span, slower than the rows one by
+        # one, so other steps are read row by row.
         consecutive = all(b - a == 1 for a, b in itertools.pairwise(ts))
         rows = slice(ts[0], ts[-1] + 1) if consecutive else None
 

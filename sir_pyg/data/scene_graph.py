@@ -68,8 +68,8 @@ def fully_connected_edge_index(num_nodes: int) -> Tensor:
 def set_fields(data: Data, fields: Mapping[str, Any]) -> Data:
     """``data[key] = value`` for every item of ``fields``, in order; returns ``data``.
 
-    The result is what PyG's item assignment gives, at a quarter of its cost (12 µs
-    against 53 µs for a seven-field graph here; the builders make two graphs per frame):
+    The result is what PyG's item assignment gives, at a fraction of its cost (the
+    builders make two graphs per frame, so the bookkeeping adds up):
     item assignment first clears ``key`` from the storage's node/edge-attribute cache,
     and looking the cache up raises and catches an ``AttributeError`` on each call when
     there is none, as in a graph just made. So without a cache the values go straight

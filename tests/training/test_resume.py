@@ -39,7 +39,7 @@ def cli_args(demo: Path, root: Path, epochs: int) -> list[str]:
         "cpu",
         "--data.init_args.data_path",
         str(demo),
-        "--data.init_args.collect",
+        "--collect",
         "null",
         "--data.init_args.cache_dir",
         str(root / "cache"),

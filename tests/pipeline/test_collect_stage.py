@@ -1,5 +1,6 @@
-"""DemoDataModule.prepare_data: collects only missing demo slots (so a finished file, and
-the scene-graph cache keyed on it, stay untouched) and names bad task lists."""
+"""The collection stage: it collects only missing demo slots (so a finished file, and the
+scene-graph cache keyed on it, stay untouched), names bad settings, and its collector
+process reports failures and dies with its parent."""
 
 from __future__ import annotations
 
@@ -14,10 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sir_pyg.data.datamodule import DemoCollection, DemoDataModule, suite_tasks
+from sir_pyg.data.datamodule import DemoDataModule
 from sir_pyg.data.hdf5 import DemoReader, DemoWriter
 from sir_pyg.data.synthetic import synthetic_observation
 from sir_pyg.envs.collect import check_collection_settings, collect_in_subprocess
+from sir_pyg.envs.make_env import DEFAULT_CAMERAS
+from sir_pyg.pipeline import DemoCollection, collect_demos
 
 pytest.importorskip("robosuite")
 
@@ -37,30 +40,55 @@ def test_complete_file_is_not_reopened(tmp_path: Path, monkeypatch: pytest.Monke
     write(path, 2)
     stamp = path.stat().st_mtime_ns
     calls: list[list[str]] = []
-    monkeypatch.setattr(DemoDataModule, "_collect", lambda self, tasks: calls.append(tasks))
+
+    def fake(out: Path, tasks: list[str], *args: object, **kwargs: object) -> bool:
+        calls.append(tasks)
+        return True
+
+    monkeypatch.setattr("sir_pyg.pipeline.collect.collect_in_subprocess", fake)
     col = DemoCollection(tasks=("lift_red_cube",), demos_per_task=2)
-    DemoDataModule(str(path), collect=col, progress=False).prepare_data()
+    outcome = collect_demos(path, col, DEFAULT_CAMERAS, progress=False)
     assert calls == [] and path.stat().st_mtime_ns == stamp
+    assert (outcome.ran, outcome.wanted, outcome.missing_before) == (False, 2, 0)
     more = DemoCollection(tasks=("lift_red_cube",), demos_per_task=3)
-    DemoDataModule(str(path), collect=more, progress=False).prepare_data()
-    assert calls == [["lift_red_cube"]]
+    outcome = collect_demos(path, more, DEFAULT_CAMERAS, progress=False)
+    assert calls == [["lift_red_cube"]] and (outcome.ran, outcome.missing_before) == (True, 1)
 
 
-def test_suite_tasks() -> None:
-    lift = suite_tasks(["lift"])
+def test_settings_are_checked_when_built() -> None:
+    lift = DemoCollection(tasks=("lift",)).task_ids
     assert len(lift) == 5 and all(t.startswith("lift_") for t in lift)
-    assert suite_tasks(["lift_red_cube", "lift"])[0] == "lift_red_cube"
-    assert len(suite_tasks(["all"])) == 21
-    with pytest.raises(ValueError, match=r"unknown task or family 'jump'"):
-        suite_tasks(["jump"])
+    assert DemoCollection(tasks=("lift_red_cube", "lift")).task_ids[0] == "lift_red_cube"
+    assert len(DemoCollection(tasks=("all",)).task_ids) == 21
+    assert len(DemoCollection(tasks=("lift_red_cube",), demos_per_task=3).wanted_slots()) == 3
+    with pytest.raises(ValueError, match=r"collect.tasks: .*unknown task or family 'jump'"):
+        DemoCollection(tasks=("jump",))
+    with pytest.raises(ValueError, match=r"collect.tasks must be a list of names"):
+        DemoCollection(tasks="lift")  # type: ignore[arg-type]
+    for key, value in (("demos_per_task", 0), ("workers", 1.5), ("image_size", True)):
+        with pytest.raises(ValueError, match=rf"collect.{key} must be an int >= 1"):
+            DemoCollection(**{key: value})  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"collect.seed must be an int >= 0, got -1"):
+        DemoCollection(seed=-1)
+    for noise in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"collect.noise must be >= 0 and finite"):
+            DemoCollection(noise=noise)
 
 
-def test_missing_file_without_collection_is_an_error(tmp_path: Path) -> None:
-    with pytest.raises(FileNotFoundError, match="does not exist; collect it"):
+def test_cameras_outside_the_suite_are_refused_before_collecting(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"cameras must be among .* got \['robot0_eye'\]"):
+        collect_demos(tmp_path / "d.hdf5", DemoCollection(), ["robot0_eye"], progress=False)
+    assert not (tmp_path / "d.hdf5").exists()
+
+
+def test_missing_file_is_an_error_naming_the_stage(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"does not exist; collect it with .*collect"):
         DemoDataModule(str(tmp_path / "none.hdf5")).prepare_data()
+    with pytest.raises(FileNotFoundError, match="does not exist; collect it"):
+        DemoDataModule(str(tmp_path / "none.hdf5")).setup()
 
 
-def test_prepare_data_collects_missing_demos_in_its_own_process(
+def test_the_stage_collects_missing_demos_in_its_own_process(
     tmp_path: Path, capfd: pytest.CaptureFixture[str]
 ) -> None:
     """The real collection, through ``python -m sir_pyg.envs.collect`` (its workers then do
@@ -69,16 +97,17 @@ def test_prepare_data_collects_missing_demos_in_its_own_process(
     col = DemoCollection(
         tasks=("lift_red_cube",), demos_per_task=1, workers=1, noise=0.1, image_size=32
     )
-    dm = DemoDataModule(str(path), collect=col, progress=False)
-    dm.prepare_data()
+    cameras = ("agentview_left", "agentview_right")
+    outcome = collect_demos(path, col, cameras, progress=False)
+    assert outcome.ran and outcome.missing_after == 0
     assert "total" in capfd.readouterr().out  # the collector's report is passed through
     with DemoReader(path) as r:
         (key,) = r.demo_keys
         meta = r.episode_meta(key)
         assert meta.task == "lift_red_cube" and meta.raw["noise"] == 0.1
         assert meta.raw["collector"] == "sir_pyg.envs.collect"  # not "__main__"
-        assert r.cameras(key) == tuple(dm.scene_graph.cameras)
-        frame = r.observation(key, 0).cameras[dm.scene_graph.cameras[0]]
+        assert r.cameras(key) == cameras
+        frame = r.observation(key, 0).cameras[cameras[0]]
         assert frame.rgb.shape == (32, 32, 3)
 
 
@@ -183,13 +212,16 @@ def test_partial_collection_stops_the_run_unless_asked_for(
 ) -> None:
     path = tmp_path / "demos.hdf5"
     write(path, 1)  # slot 0 of 2; the "collection" below leaves slot 1 empty
-    monkeypatch.setattr("sir_pyg.envs.collect.collect_in_subprocess", lambda *args, **kwargs: False)
+    monkeypatch.setattr(
+        "sir_pyg.pipeline.collect.collect_in_subprocess", lambda *args, **kwargs: False
+    )
     col = DemoCollection(tasks=("lift_red_cube",), demos_per_task=2)
     with pytest.raises(RuntimeError, match=r"1 of 2 demo slots stayed empty.*allow_partial=true"):
-        DemoDataModule(str(path), collect=col, progress=False).prepare_data()
+        collect_demos(path, col, DEFAULT_CAMERAS, progress=False)
     partial = dataclasses.replace(col, allow_partial=True)
-    with pytest.warns(UserWarning, match=r"1 of 2 demo slots stayed empty; training on"):
-        DemoDataModule(str(path), collect=partial, progress=False).prepare_data()
+    with pytest.warns(UserWarning, match=r"1 of 2 demo slots stayed empty; going on"):
+        outcome = collect_demos(path, partial, DEFAULT_CAMERAS, progress=False)
+    assert outcome.missing_after == 1
 
 
 def test_resuming_with_another_seed_is_refused(tmp_path: Path) -> None:
@@ -209,4 +241,4 @@ def test_resuming_with_another_seed_is_refused(tmp_path: Path) -> None:
         check_collection_settings(path, 0.0, 4)
     col = DemoCollection(tasks=("lift_red_cube",), demos_per_task=2, seed=4)
     with pytest.raises(ValueError, match="base seed 3"):
-        DemoDataModule(str(path), collect=col, progress=False).prepare_data()
+        collect_demos(path, col, DEFAULT_CAMERAS, progress=False)

@@ -1,0 +1,90 @@
+"""Stage 5 of the main job: closed-loop rollouts of a trained checkpoint in the embedded
+suite (:func:`sir_pyg.eval.runner.run`), one JSONL record per episode.
+
+During ``lightning fit`` the same runner is called by the
+:class:`~sir_pyg.training.rollout_callback.RolloutEvaluation` callback (the main job's final
+evaluation, trained vs untrained); this stage evaluates a checkpoint on its own, e.g. on
+other tasks, seeds or distractor counts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from sir_pyg.eval.runner import RolloutResults, run
+from sir_pyg.safe_load import load_torch_file
+from sir_pyg.training.module import AgentFactory
+
+
+def checkpoint_agent_factory(
+    checkpoint: str | Path,
+    seed: int = 0,
+    compile: bool = False,
+    trust_checkpoint: bool = False,
+) -> AgentFactory:
+    """The picklable agent factory of a :class:`~sir_pyg.training.module.PolicyModule`
+    checkpoint (read with ``weights_only=True`` unless ``trust_checkpoint``).
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: not a PolicyModule checkpoint.
+    """
+    ckpt = load_torch_file(checkpoint, what="policy checkpoint", trust=trust_checkpoint)
+    if not isinstance(ckpt, dict) or "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
+        raise ValueError(f"{checkpoint}: not a PolicyModule checkpoint (no hyper_parameters)")
+    return AgentFactory(ckpt["hyper_parameters"], ckpt["state_dict"], seed=seed, compile=compile)
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    out: str | Path,
+    tasks: Sequence[str] = ("lift",),
+    episodes: int = 4,
+    seeds: Sequence[int] | None = None,
+    distractors: int | Sequence[int] = 0,
+    workers: int = 1,
+    model: str = "",
+    train_seed: int | None = None,
+    save_frames: bool = False,
+    compile: bool = False,
+    progress: bool = True,
+) -> RolloutResults:
+    """Roll out ``checkpoint`` on ``episodes`` seeded episodes of each task and distractor
+    count, appending the records to ``out``.
+
+    Resumable and idempotent: episodes already in ``out`` are skipped, so a killed
+    evaluation continues where it stopped and a finished one does nothing.
+
+    Args:
+        checkpoint: a Lightning checkpoint of ``PolicyModule``.
+        out: the JSONL results file.
+        tasks: task ids, family names or ``"all"``. (default: ``("lift",)``)
+        episodes: episodes per task and distractor count. (default: ``4``)
+        seeds: evaluation seeds. (default: ``range(episodes)``)
+        distractors: distractor count or counts. (default: ``0``)
+        workers: rollout processes. (default: ``1``)
+        model: model name in the records. (default: the checkpoint's ``model_name``)
+        train_seed: training seed recorded with each episode. (default: ``None``)
+        save_frames: keep the first camera's RGB of each plan. (default: ``False``)
+        compile: compile the policy's inference paths. (default: ``False``)
+        progress: progress bar. (default: ``True``)
+    """
+    factory = checkpoint_agent_factory(checkpoint, compile=compile)
+    name = model or str(factory.hparams.get("model_name") or factory.hparams.get("observation"))
+    sg = factory.hparams.get("scene_graph") or {}
+    cameras = sg.get("cameras") if isinstance(sg, dict) else None
+    return run(
+        factory,
+        list(tasks),
+        episodes,
+        seeds=seeds,
+        distractors=distractors,
+        workers=workers,
+        out=Path(out),
+        **({"cameras": list(cameras)} if cameras else {}),
+        progress=progress,
+        model=name,
+        train_seed=train_seed,
+        save_frames=save_frames,
+    )
