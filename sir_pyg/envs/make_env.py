@@ -9,18 +9,28 @@ Rendering happens only when an observation is asked for (``observe=True``, the d
 Headless OpenGL: ``MUJOCO_GL=egl`` is set if unset and ``libEGL`` exists, else OSMesa
 (``MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa``); neither → a :class:`RuntimeError` saying
 what to install. The backend is fixed when robosuite is first imported in the process.
+
+:class:`TabletopTask` implements :class:`~sir_pyg.envs.protocol.RolloutEnv` and
+:class:`TabletopEnvFactory` :class:`~sir_pyg.envs.protocol.EnvFactory`: the rollout runner
+evaluates the suite through them. Its instability check reads MuJoCo's warning counters
+(:class:`MujocoStability`, shared with the RoboCasa adapter).
 """
 
 from __future__ import annotations
 
 import ctypes.util
+import functools
 import os
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from sir_pyg.constants import FAILURE_MUJOCO
 from sir_pyg.data.observation import CameraFrame, Observation
+from sir_pyg.envs.protocol import EnvInstabilityError, EnvSpec, StepResult, TaskInfo
 from sir_pyg.envs.scene import (
     DISTRACTOR_OBJECTS,
     EYE_IN_HAND,
@@ -28,7 +38,7 @@ from sir_pyg.envs.scene import (
     SCENE_MARKS,
     SCENE_OBJECTS,
 )
-from sir_pyg.envs.tasks import TaskSpec, get_task
+from sir_pyg.envs.tasks import TASKS, TaskSpec, get_task, resolve_tasks
 
 if TYPE_CHECKING:
     from sir_pyg.envs.tabletop import TabletopEnv
@@ -38,6 +48,15 @@ CAMERAS: tuple[str, ...] = (*FIXED_CAMERAS, EYE_IN_HAND)
 DEFAULT_CAMERAS: tuple[str, ...] = tuple(FIXED_CAMERAS)
 #: Control steps after which robosuite's episode ends (the wrapper reports ``done``).
 DEFAULT_HORIZON = 500
+#: Rollout horizon per task family (control steps at 20 Hz): 3-4 times the scripted experts'
+#: episode lengths (over 8 episodes of 2 tasks per family: lift 39-98 steps, stack 69-83,
+#: place 72-92, topple 28-42), leaving a slower or retrying policy room.
+EVAL_HORIZONS: dict[str, int] = {"lift": 200, "stack": 300, "place": 300, "topple": 150}
+
+#: MuJoCo warnings that mean the physics state went bad.
+INSTABILITY_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC", "mjWARN_BADCTRL")
+# Words of the exceptions MuJoCo and robosuite raise on a blown-up state.
+_INSTABILITY_WORDS = ("unstable", "instabil", "qacc", "qvel", "qpos", "nan", "inf")
 
 _GL_HELP = (
     "no headless OpenGL backend found: install EGL (Debian/Ubuntu: `apt-get install "
@@ -67,8 +86,75 @@ def ensure_gl_backend() -> str:
     return os.environ["MUJOCO_GL"]
 
 
+class MujocoInstabilityError(EnvInstabilityError):
+    """MuJoCo flagged a bad state (NaN/inf/huge qpos, qvel or qacc) or raised during a step."""
+
+    kind: ClassVar[str] = FAILURE_MUJOCO
+
+
+class MujocoStability:
+    """The instability check of a robosuite simulation (``sim``: robosuite's ``MjSim``).
+
+    MuJoCo does not raise on a bad state: it counts warnings (bad qpos, qvel, qacc, ctrl)
+    and carries on. :meth:`mark` records the counters (after a reset), :meth:`check` reports
+    a counter that grew since the last mark or check, or a non-finite qpos/qvel;
+    :meth:`classify` tells MuJoCo's own exceptions from other errors.
+    """
+
+    def __init__(self) -> None:
+        self._seen: list[int] | None = None
+
+    @staticmethod
+    def _counts(sim: Any) -> list[int]:
+        import mujoco
+
+        data = sim.data._data
+        return [
+            int(data.warning[int(getattr(mujoco.mjtWarning, w))].number)
+            for w in INSTABILITY_WARNINGS
+        ]
+
+    def mark(self, sim: Any) -> None:
+        """Take the current counters as the baseline."""
+        self._seen = self._counts(sim)
+
+    def check(self, sim: Any) -> MujocoInstabilityError | None:
+        """The instability since the last :meth:`mark` or check (with MuJoCo's warning
+        text), else ``None``; the counters become the new baseline."""
+        import mujoco
+
+        counts = self._counts(sim)
+        before = self._seen if self._seen is not None else [0] * len(counts)
+        self._seen = counts
+        data = sim.data._data
+        for name, b, a in zip(INSTABILITY_WARNINGS, before, counts, strict=True):
+            if a > b:
+                kind = getattr(mujoco.mjtWarning, name)
+                info = int(data.warning[int(kind)].lastinfo)
+                return MujocoInstabilityError(mujoco.mju_warningText(kind, info).strip())
+        if not (np.isfinite(data.qpos).all() and np.isfinite(data.qvel).all()):
+            return MujocoInstabilityError("non-finite qpos/qvel after a step")
+        return None
+
+    @staticmethod
+    def classify(error: BaseException) -> MujocoInstabilityError | None:
+        """``error`` (raised by a step) as an instability: an exception of MuJoCo's own
+        module, or one whose text names a bad state; else ``None``."""
+        text = f"{type(error).__name__} {error}".lower()
+        if type(error).__module__.startswith("mujoco") or any(
+            w in text for w in _INSTABILITY_WORDS
+        ):
+            return MujocoInstabilityError(f"{type(error).__name__}: {error}")
+        return None
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(marked={self._seen is not None})"
+
+
 class TabletopTask:
     """A :class:`~sir_pyg.envs.tabletop.TabletopEnv` bound to one task and camera set.
+
+    Implements :class:`~sir_pyg.envs.protocol.RolloutEnv`.
 
     Attributes:
         env: the robosuite environment (``env.sim`` for the MuJoCo state).
@@ -92,6 +178,7 @@ class TabletopTask:
         self.image_size = image_size
         self.render = render
         self._done = False
+        self._stability = MujocoStability()
 
     # -- task --------------------------------------------------------------------------
     @property
@@ -128,14 +215,14 @@ class TabletopTask:
             self.env.reseed(seed)
         self.env.reset()
         self._done = False
+        self._stability.mark(self.env.sim)
         return self.observation() if self._observe(observe) else None
 
-    def step(
-        self, action: np.ndarray, observe: bool | None = None
-    ) -> tuple[Observation | None, float, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray, observe: bool | None = None) -> StepResult:
         """One control step; renders only when ``observe`` (default: ``render``).
 
-        Returns ``(observation or None, reward, done, info)``; reward is ``1.0`` on success,
+        Returns ``(observation or None, reward, done, info)`` (a
+        :class:`~sir_pyg.envs.protocol.StepResult`); reward is ``1.0`` on success,
         ``done`` when successful or at the horizon; ``info["success"]``.
         """
         _, _, horizon_done, info = self.env.step(np.asarray(action, dtype=np.float64))
@@ -143,7 +230,17 @@ class TabletopTask:
         info = dict(info, success=success)
         self._done = bool(horizon_done) or success
         obs = self.observation() if self._observe(observe) else None
-        return obs, float(success), self._done, info
+        return StepResult(obs, float(success), self._done, info)
+
+    def instability(self, error: BaseException | None = None) -> MujocoInstabilityError | None:
+        """MuJoCo's instability since the last reset or check (:class:`MujocoStability`).
+
+        Args:
+            error: an exception :meth:`step` raised, to classify instead. (default: ``None``)
+        """
+        if error is not None:
+            return self._stability.classify(error)
+        return self._stability.check(self.env.sim)
 
     def _observe(self, observe: bool | None) -> bool:
         if observe is None:
@@ -200,6 +297,12 @@ class TabletopTask:
         :meth:`~sir_pyg.envs.tabletop.TabletopEnv.make_render_context_current`)."""
         self.env.make_render_context_current()
         self.env.close()
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}({self.task!r}, cameras={list(self.cameras)}, "
+            f"image_size={self.image_size}, render={self.render})"
+        )
 
 
 def make_env(
@@ -273,3 +376,79 @@ def make_env(
             ) from err
         raise
     return TabletopTask(env, spec, cams, (int(hw[0]), int(hw[1])), render)
+
+
+@functools.cache
+def _tabletop_catalog() -> Mapping[str, TaskInfo]:
+    return MappingProxyType(
+        {
+            name: TaskInfo(
+                name=name,
+                family=spec.family,
+                instruction=spec.instruction,
+                relevant=spec.relevant,
+                horizon=EVAL_HORIZONS[spec.family],
+            )
+            for name, spec in TASKS.items()
+        }
+    )
+
+
+@dataclass(frozen=True)
+class TabletopEnvFactory:
+    """Makes rendering :class:`TabletopTask` environments for the rollout runner.
+
+    Implements :class:`~sir_pyg.envs.protocol.EnvFactory` over the tasks of
+    :data:`~sir_pyg.envs.tasks.TASKS` (default horizons :data:`EVAL_HORIZONS`), with the
+    distractors of :data:`~sir_pyg.envs.scene.DISTRACTOR_OBJECTS`. It has no settings: the
+    spec decides everything.
+    """
+
+    @property
+    def tasks(self) -> Mapping[str, TaskInfo]:
+        """Every tabletop task (read-only)."""
+        return _tabletop_catalog()
+
+    @property
+    def default_cameras(self) -> tuple[str, ...]:
+        """The two fixed views (:data:`DEFAULT_CAMERAS`)."""
+        return DEFAULT_CAMERAS
+
+    @property
+    def max_distractors(self) -> int:
+        """One of each of :data:`~sir_pyg.envs.scene.DISTRACTOR_OBJECTS`."""
+        return len(DISTRACTOR_OBJECTS)
+
+    def resolve_tasks(self, names: str | Sequence[str], what: str = "tasks") -> list[str]:
+        """:func:`sir_pyg.envs.tasks.resolve_tasks`."""
+        return resolve_tasks(names, what)
+
+    def distractor_names(self, count: int) -> list[str]:
+        """Names of the first ``count`` distractors.
+
+        Raises:
+            ValueError: ``count`` is not an integer in ``0..max_distractors``.
+        """
+        if isinstance(count, bool) or not isinstance(count, int | np.integer):
+            raise ValueError(f"distractors must be integers, got {count!r}")
+        if not 0 <= count <= self.max_distractors:
+            raise ValueError(f"distractors must be in 0..{self.max_distractors}, got {count}")
+        return [o.name for o in DISTRACTOR_OBJECTS[:count]]
+
+    def prepare(self) -> None:
+        """Choose the headless GL backend (:func:`ensure_gl_backend`) before anything in
+        the process imports robosuite."""
+        ensure_gl_backend()
+
+    def __call__(self, spec: EnvSpec) -> TabletopTask:
+        """A rendering :class:`TabletopTask` of ``spec`` (robosuite's episode ends at the
+        spec's horizon)."""
+        return make_env(
+            spec.task,
+            seed=0,
+            distractors=spec.distractors,
+            cameras=spec.cameras or DEFAULT_CAMERAS,
+            image_size=spec.image_size,
+            render=True,
+            horizon=spec.horizon,
+        )

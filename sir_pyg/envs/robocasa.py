@@ -54,17 +54,25 @@ RoboCasa v1 LeRobot layout assumed (LeRobot dataset format v2.x, as RoboCasa's
 Parquet needs ``pyarrow`` (``pip install pyarrow``), videos need OpenCV (``cv2``); both are
 imported only when used. LeRobot v3.0 (several episodes per file) is refused with a clear
 error.
+
+:class:`RoboCasaEnv` implements :class:`~sir_pyg.envs.protocol.RolloutEnv` and
+:class:`RoboCasaEnvFactory` :class:`~sir_pyg.envs.protocol.EnvFactory`, so the rollout
+runner evaluates the atomic tasks as it does the tabletop suite
+(``run(..., tasks="pnp", env_factory=RoboCasaEnvFactory())``); tasks are grouped into the
+skill families of :data:`TASK_FAMILIES`.
 """
 
 from __future__ import annotations
 
+import functools
 import gzip
 import json
 import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType
+from types import MappingProxyType, ModuleType
 from typing import Any, Protocol
 
 import numpy as np
@@ -72,6 +80,8 @@ import numpy as np
 from sir_pyg import constants as c
 from sir_pyg.data.hdf5 import DemoFileError, DemoReader
 from sir_pyg.data.observation import CameraFrame, Observation
+from sir_pyg.envs.make_env import MujocoInstabilityError, MujocoStability, ensure_gl_backend
+from sir_pyg.envs.protocol import EnvSpec, StepResult, TaskInfo, resolve_task_names
 
 __all__ = [
     "ATOMIC_TASKS",
@@ -79,9 +89,12 @@ __all__ = [
     "DOOR_FIXTURES",
     "RELEVANT_NODES",
     "ROBOCASA_INSTALL_HELP",
+    "ROLLOUT_HORIZON",
+    "TASK_FAMILIES",
     "TASK_K",
     "RoboCasaDemoReader",
     "RoboCasaEnv",
+    "RoboCasaEnvFactory",
     "RoboCasaLeRobotReader",
     "SegmentationLabels",
     "StateRenderer",
@@ -128,6 +141,23 @@ ATOMIC_TASKS: tuple[str, ...] = (
     "TurnOnMicrowave",
     "TurnOffMicrowave",
 )
+
+#: The skill family of each atomic task (RoboCasa's grouping of its atomic tasks).
+TASK_FAMILIES: dict[str, str] = {
+    **{t: "pnp" for t in ATOMIC_TASKS if t.startswith("PnP")},
+    **dict.fromkeys(
+        ("OpenSingleDoor", "CloseSingleDoor", "OpenDoubleDoor", "CloseDoubleDoor"), "doors"
+    ),
+    **dict.fromkeys(("OpenDrawer", "CloseDrawer"), "drawers"),
+    **dict.fromkeys(("TurnOnStove", "TurnOffStove"), "knobs"),
+    **dict.fromkeys(("TurnOnSinkFaucet", "TurnOffSinkFaucet", "TurnSinkSpout"), "levers"),
+    **dict.fromkeys(("CoffeePressButton", "TurnOnMicrowave", "TurnOffMicrowave"), "buttons"),
+    **dict.fromkeys(("CoffeeSetupMug", "CoffeeServeMug"), "insertion"),
+}
+#: Default rollout horizon of every atomic task (control steps at 20 Hz). RoboCasa's Kitchen
+#: leaves the horizon to the caller; 500 lies within the per-task horizons RoboCasa's v1
+#: dataset registry gives its atomic tasks (200-700). Override with ``run(horizons=...)``.
+ROLLOUT_HORIZON = 500
 
 ROBOT_LABEL, GRIPPER_LABEL, BASE_LABEL = "PandaMobile", "PandaGripper", "OmronMobileBase"
 _EMBODIMENT = frozenset((ROBOT_LABEL, GRIPPER_LABEL))
@@ -345,6 +375,7 @@ class RoboCasaEnv:
     camera segmentation, and maps it with :class:`SegmentationLabels`).
 
     Needs RoboCasa and its assets (see the module docstring); cannot run without them.
+    Implements :class:`~sir_pyg.envs.protocol.RolloutEnv`.
 
     Args:
         task: an atomic task of :data:`ATOMIC_TASKS`.
@@ -358,6 +389,8 @@ class RoboCasaEnv:
         ImportError: RoboCasa is not installed.
         ValueError: unknown task or a camera the kitchen lacks.
     """
+
+    task: str
 
     def __init__(
         self,
@@ -383,6 +416,7 @@ class RoboCasaEnv:
         self.env = robosuite.make(task, robots=robot, seed=seed, **kwargs)
         self._labels: SegmentationLabels | None = None
         self._labels_model: object = None
+        self._stability = MujocoStability()
 
     # -- task --------------------------------------------------------------------------
     @property
@@ -399,23 +433,45 @@ class RoboCasaEnv:
         """RoboCasa's success check."""
         return bool(self.env._check_success())
 
-    def reset(self, observe: bool = True) -> Observation | None:
-        """A new episode; its observation when ``observe``."""
-        self.env.reset()
-        return self.observation() if observe else None
+    @property
+    def action_dim(self) -> int:
+        """Action size of the robot's controller."""
+        return int(self.env.action_dim)
 
-    def step(
-        self, action: np.ndarray, observe: bool = True
-    ) -> tuple[Observation | None, float, bool, dict[str, Any]]:
-        """One control step; renders only when ``observe``."""
+    def reset(self, seed: int | None = None, observe: bool | None = None) -> Observation | None:
+        """A new episode; its observation when ``observe`` (default: ``True``).
+
+        ``seed`` restarts the random stream the kitchen is drawn from (robosuite's
+        ``env.rng``; RoboCasa's hard reset rebuilds layout, style, objects and placements
+        from it), so the same seed gives the same kitchen.
+        """
+        if seed is not None:
+            self.env.rng = np.random.default_rng(seed)
+        self.env.reset()
+        self._stability.mark(self.env.sim)
+        return self.observation() if observe is None or observe else None
+
+    def step(self, action: np.ndarray, observe: bool | None = None) -> StepResult:
+        """One control step; renders only when ``observe`` (default: ``True``).
+
+        ``done`` when successful or at robosuite's horizon; ``info["success"]``.
+        """
         _, reward, done, info = self.env.step(np.asarray(action, dtype=np.float64))
         success = self.is_success()
-        return (
-            (self.observation() if observe else None),
+        return StepResult(
+            self.observation() if observe is None or observe else None,
             float(reward),
-            bool(done),
+            bool(done) or success,
             dict(info, success=success),
         )
+
+    def instability(self, error: BaseException | None = None) -> MujocoInstabilityError | None:
+        """MuJoCo's instability since the last reset or check
+        (:class:`~sir_pyg.envs.make_env.MujocoStability`); with ``error`` (raised by
+        :meth:`step`), whether it was one."""
+        if error is not None:
+            return self._stability.classify(error)
+        return self._stability.check(self.env.sim)
 
     # -- rendering ---------------------------------------------------------------------
     @property
@@ -493,6 +549,100 @@ class RoboCasaEnv:
     def __repr__(self) -> str:
         cams = list(self.cameras)
         return f"RoboCasaEnv({self.task!r}, cameras={cams}, image_size={self.image_size})"
+
+
+@functools.cache
+def _robocasa_catalog() -> Mapping[str, TaskInfo]:
+    return MappingProxyType(
+        {
+            t: TaskInfo(
+                name=t,
+                family=TASK_FAMILIES[t],
+                instruction="",  # each kitchen words its own (ep_meta["lang"])
+                relevant=RELEVANT_NODES[t],
+                horizon=ROLLOUT_HORIZON,
+            )
+            for t in ATOMIC_TASKS
+        }
+    )
+
+
+@dataclass(frozen=True)
+class RoboCasaEnvFactory:
+    """Makes :class:`RoboCasaEnv` kitchens for the rollout runner.
+
+    Implements :class:`~sir_pyg.envs.protocol.EnvFactory` over :data:`ATOMIC_TASKS`
+    (families :data:`TASK_FAMILIES`, horizon :data:`ROLLOUT_HORIZON`). RoboCasa places its
+    own distractors (``use_distractors`` in ``env_kwargs``), so the only distractor count
+    is ``0``. Records take each episode's instruction and relevant set from the kitchen.
+    Making an environment needs RoboCasa (see the module docstring); describing the tasks
+    does not.
+
+    Args:
+        robot: RoboCasa's robot. (default: ``"PandaMobile"``)
+        env_kwargs: passed to ``robosuite.make`` through :class:`RoboCasaEnv`.
+            (default: none)
+    """
+
+    robot: str = "PandaMobile"
+    env_kwargs: Mapping[str, Any] = field(default_factory=dict, hash=False)
+
+    @property
+    def tasks(self) -> Mapping[str, TaskInfo]:
+        """The 24 atomic tasks (read-only)."""
+        return _robocasa_catalog()
+
+    @property
+    def default_cameras(self) -> tuple[str, ...]:
+        """:data:`DEFAULT_CAMERAS`."""
+        return DEFAULT_CAMERAS
+
+    @property
+    def max_distractors(self) -> int:
+        """``0``: the kitchen's distractors are RoboCasa's own."""
+        return 0
+
+    def resolve_tasks(self, names: str | Sequence[str], what: str = "tasks") -> list[str]:
+        """Atomic tasks from task names, family names (:data:`TASK_FAMILIES`) and ``"all"``.
+
+        Raises:
+            ValueError: no name, or an unknown one.
+        """
+        return resolve_task_names(self.tasks, names, what)
+
+    def distractor_names(self, count: int) -> list[str]:
+        """``[]`` for ``count == 0``.
+
+        Raises:
+            ValueError: any other count.
+        """
+        if isinstance(count, bool) or count != 0:
+            raise ValueError(
+                f"distractors must be in 0..0 for RoboCasa (it places its own: "
+                f"env_kwargs={{'use_distractors': True}}), got {count!r}"
+            )
+        return []
+
+    def prepare(self) -> None:
+        """Choose the headless GL backend before anything imports robosuite."""
+        ensure_gl_backend()
+
+    def __call__(self, spec: EnvSpec) -> RoboCasaEnv:
+        """A :class:`RoboCasaEnv` of ``spec`` (the episode loop stops at its horizon).
+
+        Raises:
+            ImportError: RoboCasa is not installed.
+            ValueError: a distractor count other than 0, or an unknown task.
+        """
+        self.distractor_names(spec.distractors)
+        return RoboCasaEnv(
+            spec.task,
+            seed=0,
+            cameras=spec.cameras or DEFAULT_CAMERAS,
+            image_size=spec.image_size,
+            robot=self.robot,
+            **dict(self.env_kwargs),
+        )
 
 
 def _re_render_error(where: str) -> DemoFileError:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import gzip
 import importlib.util
 import json
+import pickle
 import subprocess
 import sys
 from collections.abc import Mapping
@@ -18,12 +19,17 @@ import pytest
 
 from sir_pyg.data.hdf5 import DemoFileError, DemoReader
 from sir_pyg.data.observation import CameraFrame, Observation
+from sir_pyg.envs.protocol import EnvFactory, conformance_errors
 from sir_pyg.envs.robocasa import (
     ATOMIC_TASKS,
+    DEFAULT_CAMERAS,
     RELEVANT_NODES,
+    ROLLOUT_HORIZON,
+    TASK_FAMILIES,
     TASK_K,
     RoboCasaDemoReader,
     RoboCasaEnv,
+    RoboCasaEnvFactory,
     RoboCasaLeRobotReader,
     SegmentationLabels,
     node_label,
@@ -89,6 +95,77 @@ def test_env_without_robocasa_says_how_to_install() -> None:
         RoboCasaEnv("PnPCounterToCab")
     with pytest.raises(ValueError, match="unknown RoboCasa atomic task 'PnPFridge'"):
         RoboCasaEnv("PnPFridge")
+
+
+# --- the environment protocol (structurally: RoboCasa itself cannot run here) ---------------
+
+
+def test_robocasa_env_implements_the_protocol() -> None:
+    """Every member of RolloutEnv, with its parameters (``task`` is set per instance)."""
+    assert conformance_errors(RoboCasaEnv) == []
+    assert "task" in RoboCasaEnv.__annotations__ and isinstance(RoboCasaEnv.action_dim, property)
+
+
+def test_robocasa_factory_describes_the_atomic_tasks() -> None:
+    factory = RoboCasaEnvFactory()
+    assert isinstance(factory, EnvFactory) and conformance_errors(factory, EnvFactory) == []
+    tuned = RoboCasaEnvFactory(robot="PandaOmron", env_kwargs={"use_distractors": True})
+    for f in (factory, tuned):
+        assert pickle.loads(pickle.dumps(f)) == f
+    assert hash(factory) == hash(RoboCasaEnvFactory()) and factory != tuned
+    assert list(factory.tasks) == list(ATOMIC_TASKS)
+    for task, info in factory.tasks.items():
+        assert (info.name, info.family, info.instruction) == (task, TASK_FAMILIES[task], "")
+        assert info.relevant == RELEVANT_NODES[task] and info.horizon == ROLLOUT_HORIZON
+    sizes = {f: sum(v == f for v in TASK_FAMILIES.values()) for f in set(TASK_FAMILIES.values())}
+    assert sizes == {
+        "pnp": 8,
+        "doors": 4,
+        "drawers": 2,
+        "knobs": 2,
+        "levers": 3,
+        "buttons": 3,
+        "insertion": 2,
+    }
+    assert factory.resolve_tasks("doors") == sorted(DOOR_LANG)
+    assert factory.resolve_tasks(["OpenDrawer", "drawers"]) == ["OpenDrawer", "CloseDrawer"]
+    assert factory.resolve_tasks("all") == sorted(ATOMIC_TASKS)
+    with pytest.raises(ValueError, match="unknown task or family 'lift'"):
+        factory.resolve_tasks("lift")
+    assert factory.default_cameras == DEFAULT_CAMERAS and factory.max_distractors == 0
+    assert factory.distractor_names(0) == []
+    with pytest.raises(ValueError, match=r"distractors must be in 0\.\.0 for RoboCasa"):
+        factory.distractor_names(1)
+
+
+def test_runner_settings_resolve_against_robocasa_tasks() -> None:
+    from sir_pyg.eval.runner import resolve_distractors, resolve_horizons
+
+    factory = RoboCasaEnvFactory()
+    got = resolve_horizons(["PnPCounterToCab", "OpenDrawer"], {"pnp": 300}, factory)
+    assert got == {"PnPCounterToCab": 300, "OpenDrawer": ROLLOUT_HORIZON}
+    with pytest.raises(ValueError, match=r"horizons: unknown key\(s\) \['lift'\]"):
+        resolve_horizons(["OpenDrawer"], {"lift": 100}, factory)
+    assert resolve_distractors([0], factory) == [0]
+    with pytest.raises(ValueError, match=r"distractors must be in 0\.\.0, got 1"):
+        resolve_distractors([0, 1], factory)
+
+
+class _IdleAgent:
+    def reset(self) -> None: ...
+
+    def plan(self, obs: Observation) -> Any:
+        raise AssertionError("no RoboCasa kitchen can be made here")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("robocasa") is not None, reason="robocasa present")
+def test_runner_evaluates_robocasa_through_its_factory(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Tasks, horizons and cameras resolve; making the kitchen is where RoboCasa is needed."""
+    from sir_pyg.eval.runner import run
+
+    monkeypatch.setenv("MUJOCO_GL", "egl")  # prepare() then looks for no GL library
+    with pytest.raises(ImportError, match=r"RoboCasa is not installed.*pip install -e robocasa"):
+        run(_IdleAgent, "drawers", 1, env_factory=RoboCasaEnvFactory(), progress=False)
 
 
 def test_the_24_atomic_tasks_and_their_k() -> None:

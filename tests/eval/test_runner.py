@@ -31,10 +31,10 @@ from sir_pyg.constants import (
     REC_PLANS,
     REC_WALL_TIME,
 )
-from sir_pyg.envs.make_env import TabletopTask
+from sir_pyg.envs.make_env import DEFAULT_CAMERAS, TabletopEnvFactory, TabletopTask
 from sir_pyg.envs.scene import DISTRACTOR_OBJECTS
 from sir_pyg.envs.tasks import TASKS
-from sir_pyg.eval import runner
+from sir_pyg.eval import episode, runner
 from sir_pyg.eval.runner import (
     DEFAULT_HORIZONS,
     RECORD_KEYS,
@@ -391,7 +391,7 @@ def test_env_pool_of_one_renders_after_switching_environments() -> None:
 def test_replayed_expert_succeeds() -> None:
     from sir_pyg.envs.experts import run_expert_episode
 
-    env = runner._local_pool((*runner.DEFAULT_CAMERAS,), 32).get((TASK, 0, HORIZON))
+    env = episode.local_pool(DEFAULT_CAMERAS, 32, TabletopEnvFactory()).get((TASK, 0, HORIZON))
     rec_env = _RecordingEnv(env)
     assert run_expert_episode(rec_env, 1, HORIZON)  # type: ignore[arg-type]
     actions = np.stack(rec_env.actions)

@@ -1,8 +1,9 @@
 """The runner's results files and sir-explain agree on what a valid file is.
 
-No simulator: ``_run_local`` is replaced by a stand-in that returns each job's record
-(the runner's own ``_base_record``) and notes which episodes ran, so resuming, refusing and
-dropping lines are checked in milliseconds. ``test_runner.py`` re-runs real episodes.
+No simulator: the in-process episode loop (``iter_local_records``) is replaced by a
+stand-in that returns each job's record (the runner's own ``base_record``) and notes which
+episodes ran, so resuming, refusing and dropping lines are checked without running any
+episode. ``test_runner.py`` re-runs real episodes.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ from typing import Any
 import pytest
 
 from sir_pyg.constants import REC_EPISODE_ID, REC_PLANS, REC_STEPS
-from sir_pyg.eval import runner
+from sir_pyg.eval import episode, runner
+from sir_pyg.eval import results as results_io
 from sir_pyg.eval.runner import read_jsonl, rejected_path, run, write_jsonl
 from sir_pyg.explain import RecordError, load_records
 from sir_pyg.explain.cli import main as explain_main
@@ -33,10 +35,10 @@ def ran(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     ids: list[str] = []
 
     def fake_local(
-        jobs: list[runner.EpisodeJob], factory: Any, cfg: Any
+        jobs: list[episode.EpisodeJob], factory: Any, cfg: Any
     ) -> Iterator[dict[str, Any]]:
         for job in jobs:
-            rec = runner._base_record(cfg, job)
+            rec = episode.base_record(cfg, job)
             rec[REC_STEPS] = 10
             rec[REC_PLANS] = [
                 {
@@ -54,7 +56,7 @@ def ran(monkeypatch: pytest.MonkeyPatch) -> list[str]:
             ids.append(rec[REC_EPISODE_ID])
             yield rec
 
-    monkeypatch.setattr(runner, "_run_local", fake_local)
+    monkeypatch.setattr(runner, "iter_local_records", fake_local)
     return ids
 
 
@@ -162,8 +164,8 @@ def test_runner_never_writes_a_duplicate(results: Path, ran: list[str]) -> None:
     assert ran == [] and results.read_bytes() == before
     recs = read_jsonl(results)[0]
     assert write_jsonl(results, recs) == [] and results.read_bytes() == before
-    writer = runner._JsonlWriter(
-        results, len(before), runner._read_for_append(results, False, "t")[2]
+    writer = results_io.JsonlWriter(
+        results, len(before), results_io.read_for_append(results, False, "t")[2]
     )
     try:
         with pytest.raises(RecordError, match="is already in the file"):
@@ -247,12 +249,12 @@ def test_drop_rewrites_atomically(
     already holds the lines: they are in both places, never in neither)."""
     _corrupt(results)
     before = results.read_bytes()
-    real_replace = runner.os.replace
+    real_replace = results_io.os.replace
 
     def failing_replace(src: Any, dst: Any) -> None:
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(runner.os, "replace", failing_replace)
+    monkeypatch.setattr(results_io.os, "replace", failing_replace)
     with pytest.raises(OSError, match="No space left"):
         run(object, [TASK], 4, out=results, drop_invalid_lines=True, **KW)
     assert results.read_bytes() == before and ran == []
@@ -260,7 +262,7 @@ def test_drop_rewrites_atomically(
         "results.jsonl",
         "results.jsonl.rejected",
     ]
-    monkeypatch.setattr(runner.os, "replace", real_replace)
+    monkeypatch.setattr(results_io.os, "replace", real_replace)
     with pytest.warns(UserWarning, match="moved 2 invalid line"):
         run(object, [TASK], 4, out=results, drop_invalid_lines=True, **KW)
     assert ran == [_eid(1), _eid(2)]
