@@ -93,8 +93,9 @@ REC_VIEW_SCORE = "score"
 REC_VIEW_WEIGHT = "weight"
 ROBOT_NODES = ("robot", "gripper")  # embodiment nodes, not instructed objects
 
-# --- rollout runner (sir_pyg/eval/runner.py; record keys are the REC_* above) ----------
+# --- rollout runner (sir_pyg/eval/; record keys are the REC_* above) --------------------
 FAILURE_NAN_ACTION = "nan_action"  # a plan's chunk held NaN/inf
+FAILURE_INSTABILITY = "instability"  # an environment's instability check, by default
 FAILURE_MUJOCO = "mujoco_instability"  # "mujoco_instability: <message>"
 FAILURE_WORKER_CRASH = "worker_crash"  # "worker_crash: <message>"
 FAILURE_EXCEPTION = "exception"  # "exception: <type>: <message>"

@@ -19,8 +19,8 @@ PACKAGE = Path(sir_pyg.__file__).resolve().parent
 
 #: Bottom to top; a part imports only parts of the layers below its own.
 LAYERS: list[set[str]] = [
-    {"constants", "debug", "safe_load", "processes", "worker_pool", "progress"},
-    {"compile_fallback"},
+    {"constants", "debug", "safe_load", "processes", "progress"},
+    {"compile_fallback", "worker_pool"},
     {"nn"},
     {"encoders", "text"},
     {"data"},

@@ -39,6 +39,7 @@ from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 
 import numpy as np
 
+from sir_pyg import constants as c
 from sir_pyg.data.observation import Observation
 
 __all__ = [
@@ -54,7 +55,7 @@ __all__ = [
 ]
 
 #: The failure kind of an :class:`EnvInstabilityError` (``"instability: <message>"``).
-FAILURE_INSTABILITY = "instability"
+FAILURE_INSTABILITY = c.FAILURE_INSTABILITY
 
 
 class EnvInstabilityError(RuntimeError):
