@@ -25,7 +25,8 @@ import lightning.pytorch as pl
 from lightning.pytorch.utilities import rank_zero_info
 
 from sir_pyg.constants import METRIC_ROLLOUT_SUCCESS, REC_EPISODE_ID
-from sir_pyg.envs.make_env import DEFAULT_CAMERAS
+from sir_pyg.envs.make_env import DEFAULT_CAMERAS, TabletopEnvFactory
+from sir_pyg.envs.robocasa import RoboCasaEnvFactory
 from sir_pyg.eval.runner import (
     RolloutResults,
     episode_id,
@@ -81,6 +82,12 @@ class RolloutEvaluation(pl.Callback):
         compare_untrained: at the first evaluation, also run the same episodes with the
             module's untrained initialisation (``untrained_agent_factory()``), written to
             ``untrained.jsonl`` and logged as ``rollout/success_untrained``. (default: ``False``)
+        env_factory: the environments (:class:`~sir_pyg.envs.protocol.EnvFactory`):
+            ``sir_pyg.envs.robocasa.RoboCasaEnvFactory`` for RoboCasa kitchens; tasks,
+            horizons and distractor counts are checked against it. Configs name one of the
+            package's two factories (the hint lists them, so LightningCLI can build them
+            from ``class_path``); from Python any ``EnvFactory`` works.
+            (default: ``None``, the embedded tabletop suite)
     """
 
     def __init__(
@@ -101,6 +108,7 @@ class RolloutEvaluation(pl.Callback):
         progress: bool = True,
         on_test: bool = True,
         compare_untrained: bool = False,
+        env_factory: TabletopEnvFactory | RoboCasaEnvFactory | None = None,
     ) -> None:
         super().__init__()
         if isinstance(every_n_epochs, bool) or not isinstance(every_n_epochs, int):
@@ -109,10 +117,13 @@ class RolloutEvaluation(pl.Callback):
             raise ValueError(f"every_n_epochs must be an integer >= 1, got {every_n_epochs!r}")
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
-        self.tasks = resolve_tasks(tasks)
+        self.env_factory = env_factory
+        self.tasks = (
+            env_factory.resolve_tasks(tasks, what="tasks") if env_factory else resolve_tasks(tasks)
+        )
         self.seeds = resolve_seeds(episodes, seeds)
-        self.distractors = resolve_distractors(distractors)
-        self.horizons = resolve_horizons(self.tasks, horizons)
+        self.distractors = resolve_distractors(distractors, env_factory)
+        self.horizons = resolve_horizons(self.tasks, horizons, env_factory)
         self.episodes = int(episodes)
         self.every_n_epochs = every_n_epochs
         self.workers = workers
@@ -232,6 +243,7 @@ class RolloutEvaluation(pl.Callback):
                 model=model,
                 train_seed=self.train_seed,
                 save_frames=self.save_frames,
+                env_factory=self.env_factory,
             )
             records = results.records
         gathered = [r for part in gather_objects(trainer, records) for r in part]

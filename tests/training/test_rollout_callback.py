@@ -21,7 +21,7 @@ from sir_pyg.eval.runner import read_jsonl
 from sir_pyg.training import rollout_callback
 from sir_pyg.training.rollout_callback import RolloutEvaluation
 
-sys.path.insert(0, str(Path(__file__).parents[1] / "eval"))
+sys.path.insert(0, str(Path(__file__).parents[1] / "eval"))  # test_runner_agents, episode_fakes
 from test_runner_agents import ZeroAgent
 
 TASK = "lift_red_cube"
@@ -179,3 +179,30 @@ def test_gather_without_distributed_and_bad_arguments() -> None:
     with pytest.raises(AttributeError, match="has no agent_factory"):
         cb.evaluate(SimpleNamespace(world_size=1, global_rank=0), object(), Path("x.jsonl"))  # type: ignore[arg-type]
     assert "RolloutEvaluation(tasks=['lift_red_cube']" in repr(cb)
+
+
+def test_env_factory_is_used_for_tasks_and_episodes(tmp_path: Path) -> None:
+    """The callback with another environment factory gives the records the runner gives
+    with that factory (here the protocol's fake environment, which no simulator backs)."""
+    from episode_fakes import ConstAgent, FakeEnvFactory
+
+    from sir_pyg.eval.runner import run
+
+    class ConstModule(TinyModule):
+        def agent_factory(self) -> type[ConstAgent]:  # type: ignore[override]
+            return ConstAgent
+
+    factory = FakeEnvFactory()
+    tasks = sorted(factory.tasks)[:2]
+    cb = RolloutEvaluation(
+        tasks, episodes=3, out_dir=tmp_path, progress=False, model="m", env_factory=factory
+    )
+    assert cb.tasks == tasks and set(cb.horizons) == set(tasks)
+    trainer = SimpleNamespace(world_size=1, global_rank=0)
+    got = cb.evaluate(trainer, ConstModule(), tmp_path / "e.jsonl")  # type: ignore[arg-type]
+    want = run(ConstAgent, tasks, 3, env_factory=factory, progress=False, model="m")
+    keys = ("episode_id", "task", "seed", "success", "steps", "failure")
+    assert [[r[k] for k in keys] for r in got] == [[r[k] for k in keys] for r in want]
+    assert {r["task"] for r in got} == set(tasks)
+    with pytest.raises(ValueError, match=r"lift_red_cube"):
+        RolloutEvaluation([TASK], env_factory=factory)  # not one of the fake's tasks
