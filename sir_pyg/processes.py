@@ -1,5 +1,6 @@
-"""Helpers for the processes this package runs: worker processes (demo collection, cache
-builds) and long loops (cache builds, rollouts)."""
+"""Helpers for the processes this package runs: worker processes
+(:class:`~sir_pyg.worker_pool.WorkerPool`, a collection run in a process of its own) and long
+loops (cache builds, rollouts)."""
 
 from __future__ import annotations
 

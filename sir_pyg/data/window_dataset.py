@@ -4,13 +4,9 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import multiprocessing
 import os
-import pickle
 import warnings
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeAlias, cast
@@ -22,7 +18,6 @@ from torch.utils.data import Dataset
 from torch_geometric.data import Data, InMemoryDataset
 from torch_geometric.data.separate import separate
 from torch_geometric.transforms import Compose
-from tqdm.auto import tqdm
 
 from sir_pyg import constants as c
 from sir_pyg.data.hdf5 import DemoFileError, DemoReader
@@ -30,12 +25,20 @@ from sir_pyg.data.observation import Observation, ObservationError
 from sir_pyg.data.scene_graph import set_fields
 from sir_pyg.data.scene_graph_config import SceneGraphConfig, source_fingerprint
 from sir_pyg.data.transforms import apply_many
-from sir_pyg.processes import die_with_parent, no_full_gc
+from sir_pyg.processes import no_full_gc
+from sir_pyg.progress import progress_bar
 from sir_pyg.text import TextEncoder, make_text_encoder
 from sir_pyg.text.base import EmbeddingCache
+from sir_pyg.worker_pool import WorkerPool, WorkerStartupError
 
 #: Bump when the cache layout changes (old caches are then rebuilt, never misread).
 CACHE_VERSION = 2
+#: Default of ``build_timeout``: seconds a build worker may spend on one demo before it
+#: counts as hung. A demo is at most a few hundred frames (tens of seconds through the crop
+#: encoder on 2 cores), but a worker's first demo also compiles the encoders
+#: (``torch.compile``: minutes on a slow CPU). Half an hour ends a hang without ever
+#: cutting off a slow first demo.
+BUILD_TIMEOUT_S = 1800.0
 FUSION_KEY = "fusion"
 
 Sample: TypeAlias = "dict[str, Data] | Data"
@@ -163,28 +166,25 @@ class _DemoJob:
 _BUILD_WORKER: tuple[_DemoJob, DemoReader, Compose] | None = None
 
 
-def _init_build_worker(job: _DemoJob, threads: int, parent: int) -> None:
+def _init_build_worker(job: _DemoJob) -> None:
     global _BUILD_WORKER
-    die_with_parent(parent)  # no orphan left waiting for jobs after a `kill -9`
-    torch.set_num_threads(threads)
     _BUILD_WORKER = (job, DemoReader(job.path), job.config.build_transform())
 
 
-def _build_demo(demo: str, goal: np.ndarray) -> bytes:
+def _build_demo(item: tuple[str, np.ndarray]) -> list[tuple[int, dict[str, dict[str, Any]]]]:
+    """One demo's samples, their tensors as numpy arrays (``item``: demo key and goal)."""
     if _BUILD_WORKER is None:
         raise RuntimeError("scene-graph build worker not initialised")
     job, reader, transform = _BUILD_WORKER
-    # Tensors go back as numpy arrays, pickled here: the pool's pickler would send each
-    # tensor as a shared-memory file descriptor once torch.multiprocessing is imported (a
-    # demo's thousands of tensors ran out of them: "received 0 items of ancdata"), and
-    # plain pickles of tensors load at ~0.3 ms each (20× slower than arrays).
+    demo, goal = item
+    # Tensors go back as numpy arrays: a pickled tensor loads at ~0.3 ms (20× slower than
+    # an array), and a demo has thousands of them.
     with no_full_gc():
         samples = job.run(reader, transform, demo, torch.from_numpy(goal))
-        plain = [
+        return [
             (t, {cam: {k: _to_array(v) for k, v in g.items()} for cam, g in views.items()})
             for t, views in samples
         ]
-        return pickle.dumps(plain, protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def _to_array(value: Any) -> Any:
@@ -196,8 +196,10 @@ def _to_array(value: Any) -> Any:
 _NOT_NUMPY = (torch.bfloat16, torch.float8_e4m3fn, torch.float8_e5m2)
 
 
-def _samples_from_worker(payload: bytes) -> list[tuple[int, dict[str, Data]]]:
-    """Inverse of :func:`_build_demo`'s packing (the payload comes from our own worker)."""
+def _samples_from_worker(
+    plain: list[tuple[int, dict[str, dict[str, Any]]]],
+) -> list[tuple[int, dict[str, Data]]]:
+    """Inverse of :func:`_build_demo`'s packing."""
     return [
         (
             t,
@@ -211,7 +213,7 @@ def _samples_from_worker(payload: bytes) -> list[tuple[int, dict[str, Data]]]:
                 for cam, fields in views.items()
             },
         )
-        for t, views in pickle.loads(payload)
+        for t, views in plain
     ]
 
 
@@ -253,6 +255,10 @@ class DemoWindowDataset(Dataset):
             contract (damaged chunks, wrong lengths, non-finite actions), listing them in
             one warning and in :attr:`skipped_demos`; otherwise the first such demo stops
             the build with its error (naming file, demo and key). (default: ``False``)
+        build_timeout: seconds a build worker may spend on one demo before it is killed
+            as hung (the demo is then built once more in a new worker; a second failure
+            stops the build naming the demo); ``None``: no limit; unused with
+            ``build_workers=0``. (default: :data:`BUILD_TIMEOUT_S`)
     """
 
     def __init__(
@@ -267,6 +273,7 @@ class DemoWindowDataset(Dataset):
         frames_per_batch: int = 32,
         build_workers: int = 0,
         skip_bad_demos: bool = False,
+        build_timeout: float | None = BUILD_TIMEOUT_S,
     ) -> None:
         if chunk < 1 or stride < 1:
             raise ValueError(f"`chunk` and `stride` must be >= 1, got {chunk} and {stride}")
@@ -282,6 +289,9 @@ class DemoWindowDataset(Dataset):
         self.stride = stride
         self.frames_per_batch = max(1, frames_per_batch)
         self.skip_bad_demos = bool(skip_bad_demos)
+        if build_timeout is not None and not build_timeout > 0:
+            raise ValueError(f"`build_timeout` must be > 0 seconds or None, got {build_timeout!r}")
+        self.build_timeout = build_timeout
         self.cache_dir = Path(cache_dir) if cache_dir else self.path.with_suffix(".cache")
         self.cache_file = self.cache_dir / f"{self.path.stem}-windows-{self._key()}.pt"
         with no_full_gc():  # tens of thousands of small objects made and dropped
@@ -335,7 +345,7 @@ class DemoWindowDataset(Dataset):
         cache = EmbeddingCache(self.text_encoder)
         cache.add(m.instruction for m in metas)
         goals = [cache[m.instruction].view(1, -1).float() for m in metas]
-        bar = tqdm(total=sum(lengths), desc=f"scene graphs {self.path.name}", disable=not progress)
+        bar = progress_bar(sum(lengths), f"scene graphs {self.path.name}", enabled=progress)
         try:
             built = self._build(demos, goals, lambda i: bar.update(lengths[i]))
         finally:
@@ -394,35 +404,37 @@ class DemoWindowDataset(Dataset):
         threads = max(1, torch.get_num_threads() // self.build_workers)
         results: list[list[tuple[int, dict[str, Data]]] | BaseException | None]
         results = [None] * len(demos)
-        # Spawned, not forked: this process may hold OpenMP threads and a GL context.
-        with ProcessPoolExecutor(
-            self.build_workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_build_worker,
-            initargs=(job, threads, os.getpid()),
-        ) as pool:
-            futures = {
-                # goals as arrays: plain pickles, no shared-memory descriptors
-                pool.submit(_build_demo, d, g.numpy()): i
-                for i, (d, g) in enumerate(zip(demos, goals))
-            }
-            try:
-                for fut in as_completed(futures):
-                    i = futures[fut]
-                    try:
-                        results[i] = _samples_from_worker(fut.result())
-                    except bad_demo as err:
-                        results[i] = err
-                    except BrokenProcessPool as err:
+        # goals as arrays: they pickle as plain buffers
+        items = [(d, g.numpy()) for d, g in zip(demos, goals)]
+        try:
+            with WorkerPool(
+                min(self.build_workers, len(demos)),
+                _init_build_worker,
+                (job,),
+                timeout=self.build_timeout,
+                threads=threads,
+                name="scene-graph build",
+                job_name="a demo",
+            ) as pool:
+                for outcome in pool.run(_build_demo, items):
+                    i = outcome.index
+                    if outcome.crashed:
                         raise RuntimeError(
                             f"{self.path}: a scene-graph build worker died while processing "
-                            f"{demos[i]} (killed, or out of memory?); nothing was cached"
-                        ) from err
+                            f"{demos[i]} ({'; '.join(outcome.crashes)}; killed, or out of "
+                            "memory?); nothing was cached"
+                        ) from outcome.error
+                    if outcome.error is None:
+                        results[i] = _samples_from_worker(outcome.unwrap())
+                    elif isinstance(outcome.error, bad_demo):
+                        results[i] = outcome.error
+                    else:  # the demo's own error, raised as a build here raises it
+                        raise outcome.error
                     done(i)
-            except BaseException:
-                for fut in futures:
-                    fut.cancel()
-                raise
+        except WorkerStartupError as err:
+            raise RuntimeError(
+                f"{self.path}: the scene-graph build workers could not start: {err}"
+            ) from err
         return cast("list[list[tuple[int, dict[str, Data]]] | BaseException]", results)
 
     def _load(self, payload: dict[str, Any]) -> None:

@@ -1,7 +1,8 @@
 """Collect scripted-expert demos into a robomimic-layout HDF5 file (resumable).
 
-Each demo slot is one job for a worker process (``spawn`` context; ``workers=1`` runs the
-jobs in this process), in two steps on the worker's one ``render=True`` env:
+Each demo slot is one job for a worker process (a :class:`~sir_pyg.worker_pool.WorkerPool`;
+``workers=1`` runs the jobs in this process), in two steps on the worker's one
+``render=True`` env:
 
 1. **Physics only**: the task family's scripted expert
    (:func:`sir_pyg.envs.experts.run_expert_episode`) runs without observing, recording
@@ -23,12 +24,14 @@ jobs in this process), in two steps on the worker's one ``render=True`` env:
 
 Results come back to the parent in slot order; it alone writes, one complete and flushed
 demo at a time (:class:`~sir_pyg.data.hdf5.DemoWriter`): a killed run keeps every finished
-demo. Both cores work from the first slot on (the expert rollouts used to run alone in the
-parent first, leaving the second core idle), and a worker keeps only the env of its current
-task: each robosuite env with an offscreen renderer holds about 0.5 GB, so a worker that
-kept one per task grew to 3.4 GB on the five lift tasks; it now stays near 1.5-1.6 GB, and
-the parent holds no env at all. The physics of a ``render=True`` env is the same, bit for bit,
-as that of a ``render=False`` one (tested), and as fast when nothing is observed.
+demo. A slot whose worker process dies (or runs past ``slot_timeout``) is run again once in
+a new worker, then left empty and listed in the report (a re-run retries it). Both cores
+work from the first slot on, and a worker keeps only the env of its current task (a free
+worker prefers a slot of the task it has the env of): each robosuite env with an offscreen
+renderer holds about 0.5 GB, so a worker that kept one per task grew to 3.4 GB on the five
+lift tasks; it stays near 1.5-1.6 GB, and the parent holds no env at all. The physics of a
+``render=True`` env is the same, bit for bit, as that of a ``render=False`` one (tested),
+and as fast when nothing is observed.
 
 Seeds: demo slot ``episode`` (``0 .. demos_per_task-1``) of ``task`` uses
 :func:`episode_seed` ``(task, episode, attempt, seed)``, a hash of the four numbers mapped
@@ -53,7 +56,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import shlex
 import subprocess
@@ -62,8 +64,6 @@ import tempfile
 import time
 import zlib
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
@@ -76,6 +76,8 @@ from sir_pyg.debug import debug_requested
 from sir_pyg.envs.make_env import CAMERAS, DEFAULT_CAMERAS, TabletopTask, ensure_gl_backend
 from sir_pyg.envs.tasks import FAMILIES, TASKS, resolve_tasks
 from sir_pyg.processes import die_with_parent
+from sir_pyg.progress import progress_bar
+from sir_pyg.worker_pool import Outcome, WorkerPool, WorkerStartupError
 
 __all__ = [
     "COLLECTION_SEED_OFFSET",
@@ -102,6 +104,13 @@ ENV_NAME = "sir_pyg_tabletop"
 #: ≈ 15.8 demos/min on 2 idle cores (the lift-only benchmark measured 20.6 with shorter
 #: episodes). Raise it with ``--demos-per-task``.
 CLI_DEFAULT_DEMOS_PER_TASK = 6
+#: Default of ``slot_timeout``: seconds a collection worker may spend on one demo slot
+#: before it counts as hung. A slot is at most ``max_attempts`` (5) expert episodes of 200
+#: physics-only steps plus re-rendering one episode, and the first slot of a task also
+#: makes its env; that is about 7 CPU-seconds per written demo (above) and well under a
+#: minute with every attempt failing on a loaded machine. Ten minutes leaves a >10× margin
+#: for slower machines; it exists to end a hang, not to bound a slow slot.
+SLOT_TIMEOUT_S = 600.0
 
 
 def episode_seed(task: str, episode: int, attempt: int = 0, seed: int = 0) -> int:
@@ -166,6 +175,10 @@ class CollectionReport:
         physics_time_s: worker seconds in expert rollouts (summed over the workers).
         render_time_s: worker seconds re-rendering the successful episodes (summed).
         workers: collection processes.
+        worker_failures: ``"<task> slot <episode>"`` → why that slot stays empty: its
+            worker process died (or ran past ``slot_timeout``) on both attempts, e.g.
+            ``"worker process died twice (killed by signal SIGKILL; exit code 3)"``. Such
+            slots count as missing; running the collection again retries them.
     """
 
     out: Path
@@ -174,6 +187,7 @@ class CollectionReport:
     physics_time_s: float = 0.0
     render_time_s: float = 0.0
     workers: int = 1
+    worker_failures: dict[str, str] = field(default_factory=dict)
 
     @property
     def written(self) -> int:
@@ -214,6 +228,7 @@ class CollectionReport:
             f"rollouts {self.physics_time_s:.1f} s, rendering {self.render_time_s:.1f} s, "
             f"summed over the workers), {self.demos_per_minute:.1f} demos/min"
         )
+        lines += [f"{slot}: {why}" for slot, why in self.worker_failures.items()]
         return "\n".join(lines)
 
     def _totals(self) -> TaskCounts:
@@ -314,7 +329,9 @@ class _Job:
 @dataclass
 class _SlotResult:
     """What a worker returns for a :class:`_Job`: the episode and its observations (``None``
-    when every attempt failed), the failed attempts, and the seconds of both steps."""
+    when every attempt failed), the failed attempts, and the seconds of both steps.
+    ``worker_failure`` says why the slot has no result when its worker process died on
+    it (twice): then nothing else is set."""
 
     job: _Job
     failed: int
@@ -322,6 +339,7 @@ class _SlotResult:
     steps: list[Observation] | None
     physics_s: float
     render_s: float
+    worker_failure: str | None = None
 
 
 class _Worker:
@@ -374,11 +392,8 @@ class _Worker:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(cameras: Sequence[str], image_size: int, parent: int) -> None:
+def _init_worker(cameras: Sequence[str], image_size: int) -> None:
     global _WORKER
-    # A pool worker whose parent was killed would wait for its next job forever (the job
-    # queue's write end stays open in the workers), holding ~1 GB (seen).
-    die_with_parent(parent)
     ensure_gl_backend()
     _WORKER = _Worker(cameras, image_size)
 
@@ -389,9 +404,14 @@ def _worker_job(job: _Job) -> _SlotResult:
 
 
 def _slot_results(
-    jobs: list[_Job], cameras: Sequence[str], image_size: int, workers: int
+    jobs: list[_Job],
+    cameras: Sequence[str],
+    image_size: int,
+    workers: int,
+    slot_timeout: float | None = None,
 ) -> Iterator[_SlotResult]:
-    """One :class:`_SlotResult` per job, in the order of ``jobs``."""
+    """One :class:`_SlotResult` per job, in the order of ``jobs`` (so the file's demo order
+    does not depend on which worker was faster)."""
     if not jobs:
         return
     if workers <= 1:
@@ -402,24 +422,42 @@ def _slot_results(
         finally:
             worker.close()
         return
-    # A ProcessPoolExecutor, not a multiprocessing.Pool: a Pool silently replaces a worker
-    # that dies (e.g. one that cannot re-import the parent's __main__), forever.
-    executor = ProcessPoolExecutor(
-        min(workers, len(jobs)),
-        mp_context=mp.get_context("spawn"),
-        initializer=_init_worker,
-        initargs=(tuple(cameras), image_size, os.getpid()),
-    )
+    # Jobs come sorted by task: preferring the task of a worker's previous slot keeps it on
+    # the env it has (making one costs seconds; a worker keeps one env at a time).
+    ahead: dict[int, Outcome[_Job, _SlotResult]] = {}
+    following = 0
     try:
-        yield from executor.map(_worker_job, jobs)
-    except BrokenProcessPool as err:
+        with WorkerPool(
+            min(workers, len(jobs)),
+            _init_worker,
+            (tuple(cameras), image_size),
+            timeout=slot_timeout,
+            name="collection",
+            job_name="a demo slot",
+        ) as pool:
+            for out in pool.run(_worker_job, jobs, key=lambda job: job.task):
+                ahead[out.index] = out
+                while following in ahead:
+                    yield _slot_result(ahead.pop(following))
+                    following += 1
+    except WorkerStartupError as err:
+        died = "died" if err.traceback is None else "could not start"
         raise RuntimeError(
-            f"a collection worker process died ({err}); the demos written so far are kept, "
+            f"a collection worker process {died} ({err}); the demos written so far are kept, "
             "re-run the same collection to continue (with workers=1 the collection runs in "
             "this process, where its error shows)"
         ) from err
-    finally:
-        executor.shutdown(wait=False, cancel_futures=True)
+
+
+def _slot_result(out: Outcome[_Job, _SlotResult]) -> _SlotResult:
+    """The worker's result; a slot whose worker died twice is an empty result saying why;
+    an exception raised in the worker is raised here, as collecting in this process would."""
+    if out.ok and out.result is not None:
+        return out.result
+    if out.crashed:
+        return _SlotResult(out.job, 0, None, None, 0.0, 0.0, worker_failure=out.failure)
+    assert out.error is not None
+    raise out.error
 
 
 # --- driver --------------------------------------------------------------------------------
@@ -479,20 +517,6 @@ def check_collection_settings(
                 )
 
 
-def _progress(total: int, desc: str, enabled: bool) -> Any:
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover - tqdm is optional
-        return _NoBar()
-    return tqdm(total=total, desc=desc, unit="demo", disable=not enabled, file=sys.stderr)
-
-
-class _NoBar:
-    def update(self, n: int = 1) -> None: ...
-    def set_postfix_str(self, s: str) -> None: ...
-    def close(self) -> None: ...
-
-
 def collect(
     out: str | os.PathLike[str],
     tasks: Sequence[str],
@@ -507,6 +531,7 @@ def collect(
     max_attempts: int = 5,
     compression: str | None = "lzf",
     on_demo: Callable[[str, Episode], None] | None = None,
+    slot_timeout: float | None = SLOT_TIMEOUT_S,
 ) -> CollectionReport:
     """Collect ``demos_per_task`` successful expert demos of each task into ``out``.
 
@@ -525,14 +550,18 @@ def collect(
         max_attempts: attempts per slot before it is left empty. (default: ``5``)
         compression: image compression of :class:`DemoWriter`. (default: ``"lzf"``)
         on_demo: called with ``(demo key, episode)`` after each demo is written.
+        slot_timeout: seconds a worker process may spend on one demo slot before it is
+            killed as hung (the slot is then retried once, then left empty and listed in
+            :attr:`CollectionReport.worker_failures`); ``None``: no limit; unused with
+            ``workers=1``. (default: :data:`SLOT_TIMEOUT_S`)
 
     Returns:
         The :class:`CollectionReport`.
 
     Raises:
         ValueError: unknown task or camera, or a non-positive count/size.
-        RuntimeError: no headless GL backend, or a collection worker process died (the
-            demos written before are kept).
+        RuntimeError: no headless GL backend, or collection worker processes could not
+            start or kept dying while starting (the demos written before are kept).
     """
     t0 = time.perf_counter()
     names = resolve_tasks(tasks)
@@ -551,6 +580,8 @@ def collect(
             raise ValueError(f"{what} must be an integer >= 1, got {value!r}")
     if seed < 0 or noise < 0:
         raise ValueError(f"seed and noise must be >= 0, got seed={seed}, noise={noise}")
+    if slot_timeout is not None and not slot_timeout > 0:
+        raise ValueError(f"slot_timeout must be > 0 seconds or None, got {slot_timeout!r}")
     # Fix the GL backend before robosuite is first imported (spawned workers inherit it).
     ensure_gl_backend()
     path = Path(out)
@@ -571,16 +602,20 @@ def collect(
                 todo.append((task, i))
 
     jobs = [_Job(task, i, seed, noise, max_steps, max_attempts) for task, i in todo]
-    bar = _progress(len(jobs), "demos", progress)
+    bar = progress_bar(len(jobs), "demos", unit="demo", enabled=progress)
     try:
         with DemoWriter(path, env_args=env_args, compression=compression) as writer:
-            for res in _slot_results(jobs, cams, image_size, workers):
+            for res in _slot_results(jobs, cams, image_size, workers, slot_timeout):
                 counts = report.tasks[res.job.task]
                 counts.failed += res.failed
                 report.physics_time_s += res.physics_s
                 report.render_time_s += res.render_s
                 ep = res.episode
-                if ep is None or res.steps is None:
+                if res.worker_failure is not None:
+                    counts.missing += 1
+                    slot = f"{res.job.task} slot {res.job.episode}"
+                    report.worker_failures[slot] = res.worker_failure
+                elif ep is None or res.steps is None:
                     counts.missing += 1
                 else:
                     key = writer.append_demo(
@@ -728,6 +763,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=200, help="control steps per attempt")
     p.add_argument("--max-attempts", type=int, default=5, help="attempts per demo slot")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
+    p.add_argument(
+        "--slot-timeout",
+        type=float,
+        default=SLOT_TIMEOUT_S,
+        help="seconds a worker may spend on one demo slot before it is killed as hung "
+        "(retried once, then left empty); 0 for no limit",
+    )
     # Set by collect_in_subprocess: exit when that process dies (Linux).
     p.add_argument("--parent-pid", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument(
@@ -768,6 +810,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             max_steps=args.max_steps,
             progress=not args.no_progress,
             max_attempts=args.max_attempts,
+            slot_timeout=args.slot_timeout or None,
         )
     except Exception as err:  # every failure is reported as one, never as "partial"
         message = f"{type(err).__name__}: {err}" if not isinstance(err, ValueError) else str(err)

@@ -286,6 +286,30 @@ def test_bad_build_workers(demo_file: Path) -> None:
     for bad in (-1, 1.5, True, "2"):
         with pytest.raises(ValueError, match="build_workers"):
             make(demo_file, build_workers=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="build_timeout"):
+        make(demo_file, build_timeout=0)
+
+
+def test_a_demo_whose_build_worker_dies_twice_stops_the_build_naming_it(
+    demo_file: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With stand-in worker functions (standard library only: quick to start) that kill
+    their worker on demo_1: it is retried once, then the build fails naming the demo and
+    caches nothing."""
+    import _pool_jobs
+
+    from sir_pyg.data import window_dataset
+
+    monkeypatch.setattr(window_dataset, "_init_build_worker", _pool_jobs.noop_init)
+    monkeypatch.setattr(window_dataset, "_build_demo", _pool_jobs.demo_or_die)
+    where = (
+        rf"{demo_file}: a scene-graph build worker died while processing demo_1 \(killed by "
+        r"signal SIGKILL; killed by signal SIGKILL; killed, or out of memory\?\); nothing was "
+        "cached"
+    )
+    with pytest.raises(RuntimeError, match=where):
+        make(demo_file, build_workers=2)
+    assert not list(demo_file.with_suffix(".cache").glob("*.pt"))
 
 
 def test_split_demos_is_disjoint_seeded_and_nonempty() -> None:

@@ -404,3 +404,37 @@ def test_a_worker_keeps_only_the_env_of_its_current_task(monkeypatch: pytest.Mon
         "make lift_red_cube",
         "close lift_red_cube",
     ]
+
+
+def test_a_slot_whose_worker_dies_twice_is_left_empty_and_listed(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The pool path with stand-in worker functions (standard library only: the workers
+    start in a fraction of a second): results in slot order, the dead slot empty with the
+    reason; then what the collection records for it."""
+    import _pool_jobs
+
+    monkeypatch.setattr(collect_mod, "_init_worker", _pool_jobs.noop_init)
+    monkeypatch.setattr(collect_mod, "_worker_job", _pool_jobs.slot_or_die)
+    slots = [_pool_jobs.Slot("a", 0), _pool_jobs.Slot("a", 1), _pool_jobs.Slot("b", 0)]
+    got = list(collect_mod._slot_results(slots, CAMS, SIZE, workers=2, slot_timeout=60))  # type: ignore[arg-type]
+    assert got[0] == ("a", 0) and got[2] == ("b", 0)
+    dead = got[1]
+    assert isinstance(dead, collect_mod._SlotResult) and dead.job == slots[1]
+    reason = "worker process died twice (killed by signal SIGKILL; killed by signal SIGKILL)"
+    assert (dead.worker_failure, dead.episode, dead.steps) == (reason, None, None)
+
+    def dead_slots(jobs: list[Any], *_: Any) -> Any:
+        return (collect_mod._SlotResult(j, 0, None, None, 0.0, 0.0, reason) for j in jobs)
+
+    monkeypatch.setattr(collect_mod, "_slot_results", dead_slots)
+    out = tmp_path / "dead.hdf5"
+    report = collect(out, ["lift_red_cube"], 2, workers=2, progress=False)
+    counts = report.tasks["lift_red_cube"]
+    assert (counts.written, counts.missing, counts.failed) == (0, 2, 0)
+    assert report.worker_failures == {
+        "lift_red_cube slot 0": reason,
+        "lift_red_cube slot 1": reason,
+    }
+    assert f"lift_red_cube slot 1: {reason}" in str(report)
+    assert collect_mod.existing_slots(out) == set()  # a re-run collects both again
