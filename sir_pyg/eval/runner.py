@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -76,7 +75,8 @@ from sir_pyg.eval.results import (
     rejected_path,
     write_jsonl,
 )
-from sir_pyg.eval.workers import MAX_STARTUP_FAILURES, iter_records
+from sir_pyg.eval.workers import EPISODE_TIMEOUT_S, MAX_STARTUP_FAILURES, iter_records
+from sir_pyg.progress import progress_bar
 
 if TYPE_CHECKING:
     from sir_pyg.explain.records import EpisodeKey
@@ -86,6 +86,7 @@ __all__ = [
     "DEFAULT_CAMERAS",
     "DEFAULT_HORIZONS",
     "ENV_CACHE_SIZE",
+    "EPISODE_TIMEOUT_S",
     "MAX_EVAL_SEED",
     "MAX_STARTUP_FAILURES",
     "RECORD_KEYS",
@@ -213,20 +214,6 @@ def resolve_distractors(
     return list(dict.fromkeys(int(d) for d in counts))
 
 
-def _progress(total: int, initial: int, enabled: bool) -> Any:
-    from tqdm.auto import tqdm
-
-    return tqdm(
-        total=total,
-        initial=initial,
-        desc="rollouts",
-        unit="ep",
-        disable=not enabled,
-        file=sys.stderr,
-        dynamic_ncols=True,
-    )
-
-
 # --- driver -----------------------------------------------------------------------------------
 
 
@@ -248,6 +235,7 @@ def run(
     processes: bool | None = None,
     drop_invalid_lines: bool = False,
     env_factory: EnvFactory | None = None,
+    episode_timeout: float | None = EPISODE_TIMEOUT_S,
 ) -> RolloutResults:
     """Evaluate an agent on ``episodes`` seeded episodes of each task and distractor count.
 
@@ -284,6 +272,9 @@ def run(
         env_factory: makes the environments and names their tasks
             (:class:`~sir_pyg.envs.protocol.EnvFactory`; picklable with workers).
             (default: ``None``, :class:`~sir_pyg.envs.make_env.TabletopEnvFactory`)
+        episode_timeout: with worker processes, seconds before a running episode counts
+            as hung: its worker is killed and the episode retried once, then recorded as a
+            ``worker_crash``. ``None``: no limit. (default: :data:`EPISODE_TIMEOUT_S`)
 
     Returns:
         :class:`RolloutResults` with every requested episode (the resumed ones included),
@@ -355,12 +346,12 @@ def run(
             ) from err
 
     writer = JsonlWriter(path, valid_end, existing_keys) if path is not None and todo else None
-    bar = _progress(len(jobs), len(done), progress)
+    bar = progress_bar(len(jobs), "rollouts", unit="ep", enabled=progress, initial=len(done))
     wins = sum(bool(r[REC_SUCCESS]) for r in done.values())
     try:
         if todo:
             stream = (
-                iter_records(todo, factory_bytes, cfg, int(workers))
+                iter_records(todo, factory_bytes, cfg, int(workers), episode_timeout)
                 if use_processes
                 else iter_local_records(todo, agent_factory, cfg)
             )

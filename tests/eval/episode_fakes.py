@@ -224,3 +224,32 @@ class NeverCalledFactory:
 
     def __call__(self) -> ConstAgent:
         raise AssertionError("agent factory called although every episode is in the file")
+
+
+class StallingAgent(ConstAgent):
+    """:class:`ConstAgent` that never returns from a plan of an odd seed's episode (a
+    worker stuck alive: the parent must time it out, not wait for it)."""
+
+    def plan(self, obs: Observation) -> tuple[np.ndarray, dict[str, ViewSubgraph]]:
+        if obs.instruction == instruction_of(1):
+            import time
+
+            time.sleep(3600)
+        return super().plan(obs)
+
+
+class ForkThenDieAgent(ConstAgent):
+    """:class:`ConstAgent` whose worker, in an odd seed's episode, forks a child that holds the
+    worker's descriptors (sockets, exit sentinel) and then SIGKILLs itself: the death is
+    then invisible to a parent that waits only for end-of-file or the sentinel."""
+
+    def plan(self, obs: Observation) -> tuple[np.ndarray, dict[str, ViewSubgraph]]:
+        if obs.instruction == instruction_of(1):
+            import signal
+            import time
+
+            if os.fork() == 0:  # the child keeps every inherited descriptor open
+                time.sleep(60)
+                os._exit(0)
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super().plan(obs)

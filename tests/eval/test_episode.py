@@ -12,6 +12,7 @@ import functools
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -278,3 +279,39 @@ def test_fake_env_is_made_only_after_prepare(tmp_path: Path) -> None:
     (FakeEnv refuses to exist in a process that skipped it)."""
     results = run(ConstAgent, "wait", 2, workers=2, env_factory=FakeEnvFactory(), **KW)
     assert [(r["failure"], r["steps"]) for r in results] == [(None, 5), (None, 5)]
+
+
+# --- workers that never answer ---------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("agent", "reason"),
+    [
+        (episode_fakes.StallingAgent, "timed out after 4 s"),
+        (episode_fakes.ForkThenDieAgent, "killed by signal SIGKILL"),
+    ],
+)
+def test_a_worker_that_hangs_or_dies_unseen_is_recorded_not_waited_for(
+    agent: type, reason: str
+) -> None:
+    """Two rollout workers; in seed 1's episode one worker either hangs alive or dies with
+    its descriptors held open by a forked child (so no end-of-file and no sentinel tell
+    the parent). The run ends anyway: seed 1 is retried once, then recorded as a worker
+    crash with both reasons; seed 0 and every other task finish normally."""
+    start = time.monotonic()
+    results = run(
+        agent,
+        ["push_block", "wait"],
+        2,
+        workers=2,
+        env_factory=FakeEnvFactory(),
+        episode_timeout=4.0,
+        **KW,
+    )
+    assert time.monotonic() - start < 120
+    by_key = {(r["task"], r["seed"]): r for r in results}
+    for task in ("push_block", "wait"):
+        assert by_key[(task, 0)]["failure"] is None
+        failure = by_key[(task, 1)]["failure"]
+        assert failure.startswith("worker_crash: worker process died twice"), failure
+        assert failure.count(reason) == 2, failure
