@@ -69,6 +69,7 @@ model:
     head: diffusion
     chunk: 10
     token_dim: 128
+    # Settings of each part: sir_pyg/policies/settings.py (unknown keys are refused).
     graph:
       variant: sir
       hidden_channels: 128
@@ -84,7 +85,7 @@ model:
       # The paper's form: -c conf/variants/sir_l1.yaml
       grounding_loss: bce
       shared: true
-    head_kwargs:
+    diffusion:
       width: 128
       encoder_layers: 2
       decoder_layers: 3

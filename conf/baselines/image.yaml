@@ -5,7 +5,7 @@ trainer:
 model:
   init_args:
     observation: image
-    encoder:
+    image:
       out_channels: 128
 data:
   init_args:

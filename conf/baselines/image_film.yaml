@@ -5,7 +5,7 @@ trainer:
 model:
   init_args:
     observation: image_film
-    encoder:
+    image:
       out_channels: 128
 data:
   init_args:

@@ -5,13 +5,12 @@ trainer:
 model:
   init_args:
     observation: image_pointcloud
-    encoder:
-      image:
-        out_channels: 128
-      points:
-        out_channels: 128
-        num_patches: 32
-        patch_size: 32
+    image:
+      out_channels: 128
+    pointcloud:
+      out_channels: 128
+      num_patches: 32
+      patch_size: 32
 data:
   init_args:
     batch_size: 32

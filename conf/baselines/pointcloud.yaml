@@ -6,7 +6,7 @@ trainer:
 model:
   init_args:
     observation: pointcloud
-    encoder:
+    pointcloud:
       out_channels: 128
       num_patches: 32
       patch_size: 32

@@ -7,7 +7,7 @@ trainer:
 model:
   init_args:
     head: bc_transformer
-    head_kwargs:
+    bc_transformer:  # its own key: nothing of conf/sir.yaml's diffusion settings carries over
       width: 128
       encoder_layers: 2
       decoder_layers: 2

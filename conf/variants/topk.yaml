@@ -4,14 +4,6 @@ trainer:
   default_root_dir: runs/topk
 model:
   init_args:
-    graph:
+    graph:  # the keys not set here are conf/sir.yaml's
       variant: topk
       k: 4
-      hidden_channels: 128
-      out_channels: 128
-      heads: 4
-      scorer_hidden_channels: 64
-      scorer_layers: 2
-      histogram_weight: 0.1
-      grounding_weight: 1.0
-      shared: true

@@ -1,4 +1,5 @@
-"""Policies: observation encoders, action heads and the LeRobot-style :class:`Policy`."""
+"""Policies: observation encoders, action heads, their typed settings and the LeRobot-style
+:class:`Policy`."""
 
 from sir_pyg.policies.agent import PolicyAgent
 from sir_pyg.policies.base import (
@@ -18,6 +19,14 @@ from sir_pyg.policies.image_observation_encoder import ImageObservationEncoder
 from sir_pyg.policies.normalizer import ActionNormalizer
 from sir_pyg.policies.point_cloud_observation_encoder import PointCloudObservationEncoder
 from sir_pyg.policies.policy import Policy
+from sir_pyg.policies.settings import (
+    BCTransformerHeadSettings,
+    DiffusionHeadSettings,
+    GraphEncoderSettings,
+    ImageEncoderSettings,
+    PointCloudEncoderSettings,
+    resolve_settings,
+)
 
 __all__ = [
     "HEADS",
@@ -25,17 +34,23 @@ __all__ = [
     "ActionHead",
     "ActionNormalizer",
     "BCTransformerHead",
+    "BCTransformerHeadSettings",
     "ConcatObservationEncoder",
     "DiffusionHead",
+    "DiffusionHeadSettings",
+    "GraphEncoderSettings",
     "GraphObservationEncoder",
+    "ImageEncoderSettings",
     "ImageObservationEncoder",
     "ObservationEncoder",
     "ObservationEncoding",
     "PlanRecord",
+    "PointCloudEncoderSettings",
     "PointCloudObservationEncoder",
     "Policy",
     "PolicyAgent",
     "RolloutAgent",
     "ViewSubgraph",
     "build_policy",
+    "resolve_settings",
 ]

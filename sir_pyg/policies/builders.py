@@ -1,22 +1,38 @@
-"""Build a :class:`Policy` from plain settings (what configs and checkpoints hold)."""
+"""Build a :class:`Policy` from its typed settings (:mod:`sir_pyg.policies.settings`)."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, TypeVar
 
-from sir_pyg import constants as c
 from sir_pyg.policies.base import ActionHead, ObservationEncoder
 from sir_pyg.policies.policy import Policy
+from sir_pyg.policies.settings import (
+    HEADS,
+    OBSERVATIONS,
+    BCTransformerHeadSettings,
+    DiffusionHeadSettings,
+    GraphEncoderSettings,
+    HeadSettings,
+    ImageEncoderSettings,
+    PointCloudEncoderSettings,
+    _Settings,
+)
 
-OBSERVATIONS = ("graph", "image", "image_film", "pointcloud", "image_pointcloud")
-HEADS = ("diffusion", "bc_transformer")
+__all__ = ["HEADS", "OBSERVATIONS", "build_encoder", "build_head", "build_policy"]
+
+_S = TypeVar("_S", bound=_Settings)
 
 
-def _call(what: str, cls: type, *args: Any, **kwargs: Any) -> Any:
-    try:
-        return cls(*args, **kwargs)
-    except TypeError as err:
-        raise TypeError(f"{what} settings {sorted(kwargs)}: {err}") from err
+def _typed(name: str, value: Any, cls: type[_S]) -> _S:
+    """``value`` if it is ``cls`` settings, the defaults for ``None``."""
+    if value is None:
+        return cls()
+    if not isinstance(value, cls):
+        raise TypeError(
+            f"`{name}` must be a {cls.__name__} or None, got {type(value).__name__} "
+            f"(a dict converts with {cls.__name__}.from_dict)"
+        )
+    return value
 
 
 def build_encoder(
@@ -25,10 +41,17 @@ def build_encoder(
     edge_dim: int,
     goal_dim: int,
     views: list[str],
-    graph: dict[str, Any],
-    encoder: dict[str, Any],
+    graph: GraphEncoderSettings | None = None,
+    image: ImageEncoderSettings | None = None,
+    pointcloud: PointCloudEncoderSettings | None = None,
 ) -> ObservationEncoder:
-    """The observation encoder named by ``observation`` (see :data:`OBSERVATIONS`)."""
+    """The observation encoder named by ``observation`` (see :data:`OBSERVATIONS`), with
+    the settings it reads (``None``: the defaults; the others are ignored).
+
+    Raises:
+        ValueError: an unknown observation, or a graph policy without node features.
+        TypeError: settings of the wrong class.
+    """
     if observation == "graph":
         from sir_pyg.policies.graph_observation_encoder import GraphObservationEncoder
 
@@ -36,57 +59,61 @@ def build_encoder(
             raise ValueError(
                 f"graph policy: node_dim must be >= 1, got {node_dim} (link it from the data)"
             )
-        variant = graph.get("variant", c.VARIANT_SIR)
-        if variant not in c.VARIANTS:
-            raise ValueError(f"model.graph.variant must be one of {c.VARIANTS}, got {variant!r}")
-        return _call(
-            "model.graph", GraphObservationEncoder, node_dim, goal_dim, views, edge_dim, **graph
+        kwargs = _typed("graph", graph, GraphEncoderSettings).to_dict()
+        shared = kwargs.pop("shared")
+        return GraphObservationEncoder(node_dim, goal_dim, views, edge_dim, shared=shared, **kwargs)
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"model.observation must be one of {OBSERVATIONS}, got {observation!r}")
+    from sir_pyg.policies.image_observation_encoder import ImageObservationEncoder
+    from sir_pyg.policies.point_cloud_observation_encoder import PointCloudObservationEncoder
+
+    def image_encoder(film: bool) -> ImageObservationEncoder:
+        s = _typed("image", image, ImageEncoderSettings)
+        return ImageObservationEncoder(
+            out_channels=s.out_channels,
+            num_views=len(views),
+            film=film,
+            goal_channels=goal_dim,
+            weights=s.weights,
         )
+
+    def points_encoder() -> PointCloudObservationEncoder:
+        s = _typed("pointcloud", pointcloud, PointCloudEncoderSettings)
+        return PointCloudObservationEncoder(**s.to_dict())
+
     if observation in ("image", "image_film"):
-        from sir_pyg.policies.image_observation_encoder import ImageObservationEncoder
-
-        kwargs = {
-            "film": observation == "image_film",
-            "goal_channels": goal_dim,
-            "num_views": len(views),
-            **encoder,
-        }
-        return _call("model.encoder", ImageObservationEncoder, **kwargs)
+        return image_encoder(film=observation == "image_film")
     if observation == "pointcloud":
-        from sir_pyg.policies.point_cloud_observation_encoder import PointCloudObservationEncoder
+        return points_encoder()
+    from sir_pyg.policies.concat_observation_encoder import ConcatObservationEncoder
 
-        return _call("model.encoder", PointCloudObservationEncoder, **encoder)
-    if observation == "image_pointcloud":
-        from sir_pyg.policies.concat_observation_encoder import ConcatObservationEncoder
-        from sir_pyg.policies.image_observation_encoder import ImageObservationEncoder
-        from sir_pyg.policies.point_cloud_observation_encoder import PointCloudObservationEncoder
-
-        image = _call(
-            "model.encoder.image",
-            ImageObservationEncoder,
-            **{"goal_channels": goal_dim, "num_views": len(views), **encoder.get("image", {})},
-        )
-        points = _call(
-            "model.encoder.points", PointCloudObservationEncoder, **encoder.get("points", {})
-        )
-        return ConcatObservationEncoder([image, points])
-    raise ValueError(f"model.observation must be one of {OBSERVATIONS}, got {observation!r}")
+    return ConcatObservationEncoder([image_encoder(film=False), points_encoder()])
 
 
 def build_head(
-    head: str, cond_channels: int, action_dim: int, chunk: int, kwargs: dict[str, Any]
+    head: str,
+    cond_channels: int,
+    action_dim: int,
+    chunk: int,
+    settings: HeadSettings | None = None,
 ) -> ActionHead:
-    """The action head named by ``head`` (see :data:`HEADS`)."""
+    """The action head named by ``head`` (see :data:`HEADS`) with its settings
+    (``None``: the defaults).
+
+    Raises:
+        ValueError: an unknown head.
+        TypeError: settings of another head.
+    """
     if head == "diffusion":
         from sir_pyg.policies.diffusion_head import DiffusionHead
 
-        return _call("model.head_kwargs", DiffusionHead, cond_channels, action_dim, chunk, **kwargs)
+        d = _typed("diffusion", settings, DiffusionHeadSettings)
+        return DiffusionHead(cond_channels, action_dim, chunk, **d.to_dict())
     if head == "bc_transformer":
         from sir_pyg.policies.bc_transformer_head import BCTransformerHead
 
-        return _call(
-            "model.head_kwargs", BCTransformerHead, cond_channels, action_dim, chunk, **kwargs
-        )
+        b = _typed("bc_transformer", settings, BCTransformerHeadSettings)
+        return BCTransformerHead(cond_channels, action_dim, chunk, **b.to_dict())
     raise ValueError(f"model.head must be one of {HEADS}, got {head!r}")
 
 
@@ -101,15 +128,34 @@ def build_policy(
     views: list[str],
     chunk: int,
     token_dim: int,
-    graph: dict[str, Any],
-    encoder: dict[str, Any],
-    head_kwargs: dict[str, Any],
-    normalization: str,
-    n_action_steps: int | None,
+    graph: GraphEncoderSettings | None = None,
+    image: ImageEncoderSettings | None = None,
+    pointcloud: PointCloudEncoderSettings | None = None,
+    diffusion: DiffusionHeadSettings | None = None,
+    bc_transformer: BCTransformerHeadSettings | None = None,
+    normalization: str = "minmax",
+    n_action_steps: int | None = None,
 ) -> Policy:
-    """A policy from the settings of :class:`~sir_pyg.training.module.PolicyModule`."""
-    enc = build_encoder(observation, node_dim, edge_dim, goal_dim, views, graph, encoder)
-    act = build_head(head, token_dim, action_dim, chunk, head_kwargs)
+    """A policy from the settings of :class:`~sir_pyg.training.module.PolicyModule`.
+
+    Args:
+        observation (str): See :data:`OBSERVATIONS`.
+        head (str): See :data:`HEADS`.
+        node_dim / edge_dim / goal_dim / action_dim / proprio_dim (int): The data's sizes.
+        views (list[str]): View names in token order.
+        chunk (int): Actions per chunk.
+        token_dim (int): Width of the condition tokens.
+        graph / image / pointcloud (optional): The encoders' settings; the observation's
+            are read, ``None`` gives the defaults. (default: ``None``)
+        diffusion / bc_transformer (optional): The heads' settings; ``head``'s are read.
+            (default: ``None``)
+        normalization (str, optional): Action normalisation. (default: ``"minmax"``)
+        n_action_steps (int, optional): Actions executed per chunk. (default: ``chunk``)
+    """
+    enc = build_encoder(observation, node_dim, edge_dim, goal_dim, views, graph, image, pointcloud)
+    act = build_head(
+        head, token_dim, action_dim, chunk, diffusion if head == "diffusion" else bc_transformer
+    )
     return Policy(
         enc,
         act,

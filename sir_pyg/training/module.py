@@ -18,6 +18,17 @@ from sir_pyg.data.scene_graph_config import SceneGraphConfig
 from sir_pyg.policies.base import ObsBatch, RolloutAgent
 from sir_pyg.policies.builders import HEADS, OBSERVATIONS, build_policy
 from sir_pyg.policies.policy import Policy, reference_view
+from sir_pyg.policies.settings import (
+    SETTINGS_KEYS,
+    BCTransformerHeadSettings,
+    DiffusionHeadSettings,
+    GraphEncoderSettings,
+    Head,
+    ImageEncoderSettings,
+    Observation,
+    PointCloudEncoderSettings,
+    resolve_settings,
+)
 from sir_pyg.safe_load import load_torch_file
 from sir_pyg.training.schedule import warmup_step_decay
 
@@ -31,6 +42,10 @@ class PolicyModule(L.LightningModule):
     CLI; the action statistics are copied from the data module at the start of fitting
     and saved in the state dict.
 
+    Each settings argument takes its dataclass or a plain dict of its fields (converted and
+    checked); the model reads those of its observation and head, and its hyperparameters
+    hold them as plain dicts (``None`` for the settings it does not read).
+
     Args:
         observation: ``graph``, ``image``, ``image_film``, ``pointcloud`` or
             ``image_pointcloud``. (default: ``"graph"``)
@@ -42,10 +57,23 @@ class PolicyModule(L.LightningModule):
         views: view names in token order. (default: the two agent views)
         chunk: actions per chunk. (default: ``10``)
         token_dim: width of the condition tokens. (default: ``128``)
-        graph: :class:`~sir_pyg.nn.SceneGraphEncoder` settings (``variant``, ``k``, ...)
-            plus ``shared`` (one encoder for all views).
-        encoder: settings of the image / point-cloud encoders.
-        head_kwargs: settings of the head (``width``, layers, ...).
+        graph: the graph encoder's settings
+            (:class:`~sir_pyg.policies.settings.GraphEncoderSettings`; ``observation:
+            graph``). (default: ``None``, the defaults)
+        image: the ResNet18's settings
+            (:class:`~sir_pyg.policies.settings.ImageEncoderSettings`; ``image``,
+            ``image_film``, ``image_pointcloud``). (default: ``None``)
+        pointcloud: the point-cloud encoder's settings
+            (:class:`~sir_pyg.policies.settings.PointCloudEncoderSettings`; ``pointcloud``,
+            ``image_pointcloud``). (default: ``None``)
+        diffusion / bc_transformer: the settings of the head of that name
+            (:class:`~sir_pyg.policies.settings.DiffusionHeadSettings`,
+            :class:`~sir_pyg.policies.settings.BCTransformerHeadSettings`).
+            (default: ``None``)
+        encoder / head_kwargs: the encoder's / head's settings as one plain dict, the form
+            of checkpoints written before the typed settings (see
+            :func:`~sir_pyg.policies.settings.resolve_settings`); configs use the typed
+            keys above. (default: ``None``)
         normalization: action normalisation. (default: ``"minmax"``)
         n_action_steps: actions executed per chunk in rollouts. (default: ``chunk``)
         lr / weight_decay: AdamW. (default: ``1e-4`` / ``1e-3``, the authors')
@@ -56,8 +84,8 @@ class PolicyModule(L.LightningModule):
 
     def __init__(
         self,
-        observation: str = "graph",
-        head: str = "diffusion",
+        observation: Observation = "graph",
+        head: Head = "diffusion",
         node_dim: int = 0,
         edge_dim: int = 0,
         goal_dim: int = 384,
@@ -66,7 +94,11 @@ class PolicyModule(L.LightningModule):
         views: list[str] | None = None,
         chunk: int = c.ACTION_CHUNK,
         token_dim: int = 128,
-        graph: dict[str, Any] | None = None,
+        graph: GraphEncoderSettings | None = None,
+        image: ImageEncoderSettings | None = None,
+        pointcloud: PointCloudEncoderSettings | None = None,
+        diffusion: DiffusionHeadSettings | None = None,
+        bc_transformer: BCTransformerHeadSettings | None = None,
         encoder: dict[str, Any] | None = None,
         head_kwargs: dict[str, Any] | None = None,
         normalization: str = "minmax",
@@ -90,10 +122,26 @@ class PolicyModule(L.LightningModule):
         views = list(views) if views is not None else ["agentview_left", "agentview_right"]
         if isinstance(scene_graph, dict):
             scene_graph = SceneGraphConfig(**_tuples(scene_graph))
+        settings = resolve_settings(
+            observation,
+            head,
+            {
+                "graph": graph,
+                "image": image,
+                "pointcloud": pointcloud,
+                "diffusion": diffusion,
+                "bc_transformer": bc_transformer,
+            },
+            encoder=encoder,
+            head_kwargs=head_kwargs,
+        )
         self.save_hyperparameters()
-        # Plain data in checkpoints (loadable with weights_only=True).
+        # Plain data in checkpoints (loadable with weights_only=True); the plain-dict forms
+        # are folded into the typed settings.
         self.hparams["scene_graph"] = _plain(scene_graph)
         self.hparams["views"] = views
+        self.hparams.update({k: _plain(v) for k, v in settings.items()})
+        self.hparams.update(encoder=None, head_kwargs=None)
         self.scene_graph = scene_graph
         self.text_encoder = text_encoder
         self.policy: Policy = build_policy(
@@ -107,9 +155,7 @@ class PolicyModule(L.LightningModule):
             views=views,
             chunk=chunk,
             token_dim=token_dim,
-            graph=graph or {},
-            encoder=encoder or {},
-            head_kwargs=head_kwargs or {},
+            **settings,  # type: ignore[arg-type]
             normalization=normalization,
             n_action_steps=n_action_steps,
         )
@@ -128,11 +174,12 @@ class PolicyModule(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint written by a model with other settings."""
-        theirs = checkpoint.get("hyper_parameters") or {}
+        theirs = _comparable(checkpoint.get("hyper_parameters") or {})
+        ours = _comparable(self.hparams)
         diff = {
-            k: (theirs.get(k), v)
-            for k, v in self.hparams.items()
-            if k in STRUCTURAL_HPARAMS and k in theirs and _plain(theirs.get(k)) != _plain(v)
+            k: (theirs[k], v)
+            for k, v in ours.items()
+            if k in STRUCTURAL_HPARAMS and k in theirs and theirs[k] != v
         }
         if diff:
             lines = ", ".join(
@@ -305,9 +352,7 @@ STRUCTURAL_HPARAMS = (
     "views",
     "chunk",
     "token_dim",
-    "graph",
-    "encoder",
-    "head_kwargs",
+    *SETTINGS_KEYS,
     "normalization",
     "scene_graph",
     "text_encoder",
@@ -319,6 +364,25 @@ def init_hparams(hparams: Any) -> dict[str, Any]:
     bookkeeping entries such as ``_class_path``)."""
     names = set(inspect.signature(PolicyModule.__init__).parameters) - {"self"}
     return {k: v for k, v in dict(hparams).items() if k in names}
+
+
+def _comparable(hparams: Any) -> dict[str, Any]:
+    """Plain hyperparameters with the settings as the model reads them (defaults filled
+    in, plain-dict forms of older checkpoints folded in), so that equal models compare
+    equal whichever form wrote them."""
+    hp = {str(k): v for k, v in dict(hparams).items()}
+    try:
+        settings = resolve_settings(
+            hp.get("observation", "graph"),
+            hp.get("head", "diffusion"),
+            {k: hp.get(k) for k in SETTINGS_KEYS},
+            encoder=hp.get("encoder"),
+            head_kwargs=hp.get("head_kwargs"),
+        )
+    except (ValueError, TypeError):
+        settings = {}  # settings this version cannot read: compared as written
+    hp.update(settings)
+    return {k: _plain(v) for k, v in hp.items()}
 
 
 def _plain(value: Any) -> Any:

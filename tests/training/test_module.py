@@ -13,6 +13,13 @@ import pytest
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 
+from sir_pyg.policies.settings import (
+    SETTINGS_KEYS,
+    DiffusionHeadSettings,
+    GraphEncoderSettings,
+    ImageEncoderSettings,
+    PointCloudEncoderSettings,
+)
 from sir_pyg.safe_load import UntrustedFileError
 from sir_pyg.training import AgentFactory, PolicyModule, load_agent, warmup_step_decay
 
@@ -135,17 +142,96 @@ def test_nan_loss_stops_with_a_clear_message_and_keeps_the_checkpoint(
 
 def test_bad_settings() -> None:
     with pytest.raises(ValueError, match=r"model\.observation must be one of"):
-        PolicyModule(observation="video", node_dim=4)
+        PolicyModule(observation="video", node_dim=4)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match=r"model\.head must be one of"):
-        PolicyModule(head="gpt", node_dim=4)
-    with pytest.raises(ValueError, match=r"model\.graph\.variant must be one of"):
-        PolicyModule(node_dim=4, graph={"variant": "best"})
-    with pytest.raises(TypeError, match=r"model\.graph settings"):
-        PolicyModule(node_dim=4, graph={"variant": "sir", "widht": 3})
+        PolicyModule(head="gpt", node_dim=4)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"model\.graph\.variant must be one of .*'best'"):
+        PolicyModule(node_dim=4, graph={"variant": "best"})  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"model\.graph\.hiden_channels: .*'hidden_channels'"):
+        PolicyModule(node_dim=4, graph={"variant": "sir", "hiden_channels": 3})  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"model\.diffusion\.heads must divide width \(32\)"):
+        PolicyModule(node_dim=4, diffusion={"width": 32, "heads": 5})  # type: ignore[arg-type]
+    # The plain-dict forms name the key as written.
+    with pytest.raises(ValueError, match=r"model\.head_kwargs\.widht: .*did you mean 'width'"):
+        PolicyModule(node_dim=4, head_kwargs={"widht": 3})
+    with pytest.raises(ValueError, match=r"model\.encoder\.pionts: .*image, points"):
+        PolicyModule(observation="image_pointcloud", encoder={"pionts": {}})
+    with pytest.raises(ValueError, match=r"model\.head_kwargs: disagrees with model\.diffusion"):
+        PolicyModule(node_dim=4, head_kwargs={"width": 64}, diffusion=DiffusionHeadSettings())
+    with pytest.raises(TypeError, match=r"model\.graph must be a GraphEncoderSettings"):
+        PolicyModule(node_dim=4, graph=[("variant", "sir")])  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="node_dim must be >= 1"):
         PolicyModule()
     with pytest.raises(ValueError, match="no `scene_graph`"):
         AgentFactory({"scene_graph": None}, {})
+
+
+def test_settings_in_hyperparameters_are_plain_and_complete() -> None:
+    """Typed settings, plain dicts and the older one-dict forms build the same model; the
+    hyperparameters hold the settings the model reads as complete plain dicts."""
+    typed = PolicyModule(
+        node_dim=4,
+        graph=GraphEncoderSettings(variant="topk", k=2, hidden_channels=16),
+        diffusion=DiffusionHeadSettings(width=32, heads=2),
+    )
+    plain = PolicyModule(
+        node_dim=4,
+        graph={"variant": "topk", "k": 2, "hidden_channels": 16},  # type: ignore[arg-type]
+        head_kwargs={"width": 32, "heads": 2},
+    )
+    assert dict(typed.hparams) == dict(plain.hparams)
+    assert (
+        typed.hparams["graph"]
+        == GraphEncoderSettings(variant="topk", k=2, hidden_channels=16).to_dict()
+    )
+    assert typed.hparams["diffusion"] == DiffusionHeadSettings(width=32, heads=2).to_dict()
+    for unread in ("image", "pointcloud", "bc_transformer", "encoder", "head_kwargs"):
+        assert typed.hparams[unread] is None, unread
+    assert str(typed.policy) == str(plain.policy)
+    assert typed.policy.state_dict().keys() == plain.policy.state_dict().keys()
+    # Baselines: the older `encoder` dict goes to the settings its observation reads.
+    old = PolicyModule(
+        observation="image_pointcloud",
+        encoder={"image": {"out_channels": 32}, "points": {"out_channels": 32, "num_patches": 8}},
+    )
+    new = PolicyModule(
+        observation="image_pointcloud",
+        image=ImageEncoderSettings(out_channels=32),
+        pointcloud=PointCloudEncoderSettings(out_channels=32, num_patches=8),
+    )
+    assert dict(old.hparams) == dict(new.hparams) and new.hparams["graph"] is None
+    assert str(old.policy) == str(new.policy)
+
+
+def _older_form(hparams: dict) -> dict:  # type: ignore[type-arg]
+    """Hyperparameters as checkpoints held them before the typed settings: partial plain
+    dicts under ``graph``, ``encoder`` and ``head_kwargs``."""
+    old = {k: v for k, v in hparams.items() if k not in SETTINGS_KEYS}
+    defaults = GraphEncoderSettings().to_dict()
+    old["graph"] = {k: v for k, v in hparams["graph"].items() if v != defaults[k]}
+    old["encoder"] = None
+    old["head_kwargs"] = hparams[hparams["head"]]
+    return old
+
+
+def test_checkpoints_of_the_older_form_still_load(dm, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    torch.manual_seed(0)
+    module = tiny_module(dm)
+    ckpt = tmp_path / "old.ckpt"
+    old = _older_form(dict(module.hparams))
+    assert "diffusion" not in old and old["graph"]["hidden_channels"] == 32
+    torch.save({"hyper_parameters": old, "state_dict": module.state_dict()}, ckpt)
+    obs = tiny_observation(7, 3)
+    live = AgentFactory(dict(module.hparams), module.state_dict())()
+    loaded = load_agent(str(ckpt))  # weights_only: the older form is plain data too
+    live.reset()
+    loaded.reset()
+    np.testing.assert_array_equal(live.plan(obs)[0], loaded.plan(obs)[0])
+    # Resuming from it with the same settings is accepted, with others refused by name.
+    module.on_load_checkpoint({"hyper_parameters": old})
+    other = {**old, "head_kwargs": {**old["head_kwargs"], "decoder_layers": 2}}
+    with pytest.raises(ValueError, match=r"other settings \(diffusion: checkpoint .*"):
+        module.on_load_checkpoint({"hyper_parameters": other})
 
 
 def test_model_names() -> None:

@@ -1,0 +1,277 @@
+"""The policy settings through the command line (``sir_pyg.cli``): a misspelt key, a wrong
+type or a bad value of the graph, encoder or head settings is one line naming the key,
+before any data work; the experiment configs stack as partial overrides, and switching the
+head inherits nothing of the other head's settings."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+import yaml
+
+from sir_pyg.cli import SirCLI, main
+from sir_pyg.data.datamodule import DemoDataModule
+from sir_pyg.policies import BCTransformerHead, DiffusionHead
+from sir_pyg.policies.settings import (
+    SETTINGS_KEYS,
+    BCTransformerHeadSettings,
+    DiffusionHeadSettings,
+    GraphEncoderSettings,
+    ImageEncoderSettings,
+    PointCloudEncoderSettings,
+)
+from sir_pyg.training import PolicyModule
+
+CONF = Path(__file__).resolve().parents[2] / "conf"
+SIR = str(CONF / "sir.yaml")
+BC = str(CONF / "heads" / "bc_transformer.yaml")
+TOPK = str(CONF / "variants" / "topk.yaml")
+IMAGE_POINTCLOUD = str(CONF / "baselines" / "image_pointcloud.yaml")
+ARGS = "--model.init_args."
+
+#: (extra arguments, key named, texts the line holds: the value and what is allowed).
+REFUSED: dict[str, tuple[list[str], str, list[str]]] = {
+    "misspelt graph key": (
+        [ARGS + "graph.hiden_channels", "3"],
+        "model.init_args.graph.hiden_channels",
+        ["unknown key", "did you mean 'hidden_channels'"],
+    ),
+    "graph type": (
+        [ARGS + "graph.hidden_channels", "abc"],
+        "model.init_args.graph.hidden_channels",
+        ["expected an int", "'abc'"],
+    ),
+    "graph range": (
+        [ARGS + "graph.hidden_channels", "0"],
+        "model.init_args.graph.hidden_channels",
+        [">= 1", "got 0"],
+    ),
+    "graph bool": (
+        [ARGS + "graph.shared", "maybe"],
+        "model.init_args.graph.shared",
+        ["expected a bool", "'maybe'"],
+    ),
+    "graph variant": (
+        [ARGS + "graph.variant", "best"],
+        "model.init_args.graph.variant",
+        ["'best'", "'sir'", "'topk'"],
+    ),
+    "fixed k without k": (
+        [ARGS + "graph.variant", "topk"],
+        "model.init_args.graph.k",
+        ["variant 'topk'", "got None"],
+    ),
+    "misspelt head key": (
+        [ARGS + "diffusion.widht", "3"],
+        "model.init_args.diffusion.widht",
+        ["did you mean 'width'"],
+    ),
+    "head heads": (
+        [ARGS + "diffusion.heads", "3"],
+        "model.init_args.diffusion.heads",
+        ["must divide width (128)", "got 3"],
+    ),
+    "bc output": (
+        [ARGS + "bc_transformer.output", "mdn"],
+        "model.init_args.bc_transformer.output",
+        ["'deterministic'", "'gmm'", "'mdn'"],
+    ),
+    "head name": (
+        [ARGS + "head", "gpt"],
+        "model.init_args.head",
+        ["'diffusion'", "'bc_transformer'", "'gpt'"],
+    ),
+    "observation name": (
+        [ARGS + "observation", "video"],
+        "model.init_args.observation",
+        ["'image_pointcloud'", "'video'"],
+    ),
+    "image weights": (
+        [ARGS + "image.weights", "IMAGENET"],
+        "model.init_args.image.weights",
+        ["'IMAGENET1K_V1'", "'IMAGENET'"],
+    ),
+    "point features": (
+        [ARGS + "pointcloud.in_channels", "2"],
+        "model.init_args.pointcloud.in_channels",
+        [">= 3", "got 2"],
+    ),
+    "misspelt key in the one-dict form": (
+        [ARGS + "head_kwargs", '{"widht": 3}'],
+        "model.init_args.head_kwargs.widht",
+        ["did you mean 'width'"],
+    ),
+    "one-dict form disagreeing": (
+        [ARGS + "head_kwargs", '{"width": 64}'],
+        "model.init_args.head_kwargs",
+        ["disagrees with model.diffusion"],
+    ),
+}
+
+
+@pytest.fixture(autouse=True)
+def plain_argv(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """No pytest arguments in sys.argv (LightningCLI warns), no debug setting, and a
+    working directory of its own (the config's relative paths land there)."""
+    monkeypatch.setattr(sys, "argv", ["lightning"])
+    monkeypatch.delenv("SIR_DEBUG", raising=False)
+    monkeypatch.chdir(tmp_path)
+
+
+@pytest.fixture
+def data_work(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The stages that would collect, pre-train or build the cache, and the data module's
+    hooks: a call is recorded and stops the run."""
+    calls: list[str] = []
+
+    def refuse(name: str) -> Callable[..., None]:
+        def hook(*args: object, **kwargs: object) -> None:
+            calls.append(name)
+            raise AssertionError(f"{name} ran for a refused setting")
+
+        return hook
+
+    monkeypatch.setattr(DemoDataModule, "prepare_data", refuse("prepare_data"))
+    monkeypatch.setattr(DemoDataModule, "setup", refuse("setup"))
+    for stage in ("collect_demos", "pretrain_encoders", "build_cache"):  # what the CLI calls
+        monkeypatch.setattr(f"sir_pyg.pipeline.{stage}", refuse(stage))
+    return calls
+
+
+def _refusal(args: list[str], capfd: pytest.CaptureFixture[str]) -> str:
+    with pytest.raises(SystemExit) as exit_:
+        main(args)
+    assert exit_.value.code == 2
+    err = capfd.readouterr().err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+@pytest.mark.parametrize("case", sorted(REFUSED))
+def test_bad_setting_is_one_line_naming_the_key_before_any_data_work(
+    case: str, data_work: list[str], capfd: pytest.CaptureFixture[str]
+) -> None:
+    extra, key, texts = REFUSED[case]
+    line = _refusal(["fit", "-c", SIR, *extra], capfd)
+    assert line.startswith(f"lightning: error: {key}: "), line
+    for text in texts:
+        assert text in line, (text, line)
+    assert data_work == []
+
+
+def test_misspelt_key_in_a_stacked_config_file(
+    tmp_path: Path, data_work: list[str], capfd: pytest.CaptureFixture[str]
+) -> None:
+    overlay = tmp_path / "mine.yaml"
+    overlay.write_text("model:\n  init_args:\n    bc_transformer:\n      outptu: gmm\n")
+    line = _refusal(["fit", "-c", SIR, "-c", BC, "-c", str(overlay)], capfd)
+    assert line.startswith("lightning: error: model.init_args.bc_transformer.outptu: "), line
+    assert "did you mean 'output'" in line
+    assert data_work == []
+
+
+def _model(*args: str) -> PolicyModule:
+    cli = main(["-c", SIR, *args, "--trainer.accelerator", "cpu"], run=False)
+    assert isinstance(cli.model, PolicyModule)
+    return cli.model
+
+
+def _sir_graph() -> dict[str, Any]:
+    graph = yaml.safe_load(Path(SIR).read_text())["model"]["init_args"]["graph"]
+    return GraphEncoderSettings.from_dict(graph).to_dict()
+
+
+def test_switching_the_head_inherits_nothing_of_the_other_head(data_work: list[str]) -> None:
+    """``conf/heads/bc_transformer.yaml`` on ``conf/sir.yaml``: the BC head gets the
+    overlay's settings over its own defaults, none of the diffusion head's (also not a
+    diffusion value given on the command line for a name both heads have)."""
+    bc_file = yaml.safe_load(Path(BC).read_text())["model"]["init_args"]["bc_transformer"]
+    model = _model("-c", BC, ARGS + "diffusion.dropout", "0.5", ARGS + "diffusion.heads", "8")
+    assert isinstance(model.policy.head, BCTransformerHead)
+    assert model.hparams["bc_transformer"] == BCTransformerHeadSettings(**bc_file).to_dict()
+    assert model.hparams["bc_transformer"]["dropout"] == 0.0
+    assert model.hparams["bc_transformer"]["max_cond_tokens"] == 64  # not diffusion's 256
+    assert model.hparams["diffusion"] is None and model.model_name == "sir+bc"
+    # And back: the diffusion settings of conf/sir.yaml are intact.
+    back = _model("-c", BC, ARGS + "head", "diffusion")
+    assert isinstance(back.policy.head, DiffusionHead)
+    sir_head = yaml.safe_load(Path(SIR).read_text())["model"]["init_args"]["diffusion"]
+    assert back.hparams["diffusion"] == DiffusionHeadSettings(**sir_head).to_dict()
+    assert back.hparams["bc_transformer"] is None
+    assert data_work == []
+
+
+def test_experiment_configs_are_partial_overrides(data_work: list[str]) -> None:
+    topk = _model("-c", TOPK)
+    assert topk.hparams["graph"] == {**_sir_graph(), "variant": "topk", "k": 4}
+    assert topk.model_name == "topk"
+    both = _model("-c", IMAGE_POINTCLOUD)
+    assert both.hparams["image"] == ImageEncoderSettings(out_channels=128).to_dict()
+    assert (
+        both.hparams["pointcloud"]
+        == PointCloudEncoderSettings(out_channels=128, num_patches=32, patch_size=32).to_dict()
+    )
+    assert both.hparams["graph"] is None and both.model_name == "image_pointcloud"
+    # A config written in the one-dict form still works.
+    old = Path("old.yaml")
+    old.write_text(
+        "model:\n  init_args:\n    head: bc_transformer\n    head_kwargs:\n"
+        "      width: 64\n      output: deterministic\n"
+    )
+    legacy = _model("-c", str(old))
+    assert (
+        legacy.hparams["bc_transformer"]
+        == BCTransformerHeadSettings(width=64, output="deterministic").to_dict()
+    )
+    assert legacy.hparams["head_kwargs"] is None
+    assert data_work == []
+
+
+class _BuiltError(Exception):
+    """Raised where the data stages would start, once the model is built."""
+
+
+def _built_by(args: list[str], monkeypatch: pytest.MonkeyPatch) -> PolicyModule:
+    """The model ``lightning fit <args>`` builds (stopped before the data stages)."""
+    built: list[PolicyModule] = []
+
+    def capture(self: SirCLI, upto: str = "cache") -> None:
+        assert isinstance(self.model, PolicyModule)
+        built.append(self.model)
+        raise _BuiltError
+
+    monkeypatch.setattr(SirCLI, "run_data_stages", capture)
+    with pytest.raises(_BuiltError):
+        main(args)
+    return built[0]
+
+
+def test_checkpoint_hyperparameters_parse_back(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, data_work: list[str]
+) -> None:
+    """``--ckpt_path <file>`` parses the checkpoint's hyperparameters back into the config
+    (LightningCLI): the plain settings it holds, and those of checkpoints written before
+    the typed settings (one-dict forms, partial graph dicts), validate."""
+    hparams = dict(_model("-c", TOPK).hparams)
+    ckpt = tmp_path / "topk.ckpt"
+    torch.save({"hyper_parameters": hparams, "state_dict": {}}, ckpt)
+    assert torch.load(ckpt, weights_only=True)["hyper_parameters"] == hparams
+    args = ["fit", "-c", SIR, "--trainer.accelerator", "cpu", "--ckpt_path"]
+    model = _built_by([*args, str(ckpt)], monkeypatch)
+    # The checkpoint's settings, not the config's variant.
+    assert model.hparams["graph"] == hparams["graph"] and model.model_name == "topk"
+    older = {k: v for k, v in hparams.items() if k not in SETTINGS_KEYS}
+    defaults = GraphEncoderSettings().to_dict()
+    older["graph"] = {k: v for k, v in hparams["graph"].items() if v != defaults[k]}
+    older["head_kwargs"] = hparams["diffusion"]
+    ckpt_old = tmp_path / "older.ckpt"
+    torch.save({"hyper_parameters": older, "state_dict": {}}, ckpt_old)
+    model = _built_by([*args, str(ckpt_old)], monkeypatch)
+    assert model.hparams["graph"] == hparams["graph"]
+    assert model.hparams["diffusion"] == hparams["diffusion"]
