@@ -12,9 +12,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+from sir_pyg.envs.protocol import EnvFactory
 from sir_pyg.eval.runner import RolloutResults, run
 from sir_pyg.safe_load import load_torch_file
-from sir_pyg.training.module import AgentFactory
+from sir_pyg.training.module import AgentFactory, model_name
 
 
 def checkpoint_agent_factory(
@@ -49,6 +50,7 @@ def evaluate_checkpoint(
     save_frames: bool = False,
     compile: bool = False,
     progress: bool = True,
+    env_factory: EnvFactory | None = None,
 ) -> RolloutResults:
     """Roll out ``checkpoint`` on ``episodes`` seeded episodes of each task and distractor
     count, appending the records to ``out``.
@@ -69,9 +71,10 @@ def evaluate_checkpoint(
         save_frames: keep the first camera's RGB of each plan. (default: ``False``)
         compile: compile the policy's inference paths. (default: ``False``)
         progress: progress bar. (default: ``True``)
+        env_factory: the environments. (default: ``None``, the embedded tabletop suite)
     """
     factory = checkpoint_agent_factory(checkpoint, compile=compile)
-    name = model or str(factory.hparams.get("model_name") or factory.hparams.get("observation"))
+    name = model or model_name(factory.hparams)
     sg = factory.hparams.get("scene_graph") or {}
     cameras = sg.get("cameras") if isinstance(sg, dict) else None
     return run(
@@ -82,9 +85,10 @@ def evaluate_checkpoint(
         distractors=distractors,
         workers=workers,
         out=Path(out),
-        **({"cameras": list(cameras)} if cameras else {}),
+        cameras=list(cameras) if cameras else None,  # None: the environment's own
         progress=progress,
         model=name,
         train_seed=train_seed,
         save_frames=save_frames,
+        env_factory=env_factory,
     )

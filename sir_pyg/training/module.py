@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import lightning as L
@@ -31,6 +31,18 @@ from sir_pyg.policies.settings import (
 )
 from sir_pyg.safe_load import load_torch_file
 from sir_pyg.training.schedule import warmup_step_decay
+
+
+def model_name(hparams: Mapping[str, Any]) -> str:
+    """Short name for result tables from a :class:`PolicyModule`'s hyperparameters (also a
+    checkpoint's): the sparsification variant (``fc_graph`` for ``none``) or the observation
+    baseline, with ``+bc`` for the BC-Transformer head."""
+    if hparams.get("observation", "graph") == "graph":
+        variant = (hparams.get("graph") or {}).get("variant", c.VARIANT_SIR)
+        name = "fc_graph" if variant == c.VARIANT_NONE else str(variant)
+    else:
+        name = str(hparams["observation"])
+    return name + ("+bc" if hparams.get("head") == "bc_transformer" else "")
 
 
 class PolicyModule(L.LightningModule):
@@ -162,15 +174,8 @@ class PolicyModule(L.LightningModule):
 
     @property
     def model_name(self) -> str:
-        """Short name for result tables: the sparsification variant (``fc_graph`` for
-        ``none``) or the observation baseline, with ``+bc`` for the BC-Transformer head."""
-        hp: Any = self.hparams
-        if hp.observation == "graph":
-            variant = (hp.graph or {}).get("variant", c.VARIANT_SIR)
-            name = "fc_graph" if variant == c.VARIANT_NONE else str(variant)
-        else:
-            name = str(hp.observation)
-        return name + ("+bc" if hp.head == "bc_transformer" else "")
+        """:func:`model_name` of this module's hyperparameters."""
+        return model_name(self.hparams)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Refuse a checkpoint written by a model with other settings."""
