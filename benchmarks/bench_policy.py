@@ -34,7 +34,6 @@ from __future__ import annotations
 import argparse
 import copy
 import functools
-import inspect
 import json
 import os
 import pickle
@@ -204,13 +203,9 @@ def build_module(setup: Setup, row: Row, sg: SceneGraphConfig) -> PolicyModule:
     args["head"] = row.head
     args["graph"] = {**args.get("graph", {}), **row.graph}
     args["encoder"] = {**(args.get("encoder") or {}), **row.encoder}
-    if row.head == "bc_transformer":
-        from sir_pyg.policies.bc_transformer_head import BCTransformerHead
-
-        accepted = set(inspect.signature(BCTransformerHead).parameters)
-        args["head_kwargs"] = {
-            k: v for k, v in args.get("head_kwargs", {}).items() if k in accepted
-        }
+    if row.head == "bc_transformer":  # the head's settings of its experiment config
+        overlay = yaml.safe_load((ROOT / "conf" / "heads" / "bc_transformer.yaml").read_text())
+        args["bc_transformer"] = overlay["model"]["init_args"]["bc_transformer"]
     views = ["fusion"] if sg.views == "fusion" else list(sg.cameras)
     if row.observation != "graph":
         args.pop("graph")

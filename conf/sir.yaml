@@ -58,7 +58,7 @@ trainer:
         episodes: 4
         every_n_epochs: 30  # = max_epochs: one final evaluation
         compare_untrained: true
-        workers: 1
+        workers: 2  # both cores; the worker pool retries, then records, a hung or dead worker
         out_dir: rollouts  # -> <default_root_dir>/rollouts (sir_pyg.cli)
         model: null  # the module's model_name (sir, topk, image, ...)
         train_seed: 0
