@@ -28,8 +28,8 @@ demo. A slot whose worker process dies (or runs past ``slot_timeout``) is run ag
 a new worker, then left empty and listed in the report (a re-run retries it). Both cores
 work from the first slot on, and a worker keeps only the env of its current task (a free
 worker prefers a slot of the task it has the env of): each robosuite env with an offscreen
-renderer holds about 0.5 GB, so a worker that kept one per task grew to 3.4 GB on the five
-lift tasks; it stays near 1.5-1.6 GB, and the parent holds no env at all. The physics of a
+renderer holds about 0.5 GB, so keeping one per task would multiply a worker's memory by
+the number of tasks; the parent holds no env at all. The physics of a
 ``render=True`` env is the same, bit for bit, as that of a ``render=False`` one (tested),
 and as fast when nothing is observed.
 
@@ -660,9 +660,8 @@ def collect_in_subprocess(
     bar and report are passed through); ``True`` when every slot is filled.
 
     Why a process of its own: spawned workers re-import the parent's ``__main__``. Under
-    ``lightning fit`` that is the whole CLI (torch, Lightning, PyG, the model), and each
-    collection worker grew to 2.5 GB instead of 1.5 GB under the collector's own CLI
-    (measured in ``make train``; 6.8 GB in all, over the 6 GB budget).
+    ``lightning fit`` that is the whole CLI (torch, Lightning, PyG, the model): about 1 GB
+    more per collection worker than under the collector's own small CLI.
 
     Raises:
         RuntimeError: the collection failed or was killed; the message carries its last

@@ -161,7 +161,9 @@ def test_two_workers_give_the_same_records_and_a_second_run_does_nothing(
         **KW,
     )
     assert strip(results.records) == strip(local.records)
-    assert strip(RolloutResults.load(out).records) == strip(local.records)
+    # The file holds the records in the order the workers finished them.
+    on_disk = sorted(RolloutResults.load(out).records, key=lambda r: r["episode_id"])
+    assert strip(on_disk) == strip(sorted(local.records, key=lambda r: r["episode_id"]))
     before = out.read_bytes()
     for workers in (1, 2):  # nothing to do: no agent is made, nothing is written
         again = run(
