@@ -4,6 +4,7 @@ names, proprioception, 7-d actions) and an untrained crop encoder checkpoint."""
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -81,3 +82,26 @@ def tiny_crop_encoder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("tiny_encoders") / "crop_resnet8.pt"
     save_encoder(ResNet8(embedding_dim=37), path)
     return path
+
+
+@pytest.fixture
+def data_work(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """The stages that would collect, pre-train or build the cache, and the data module's
+    hooks: a call is recorded and stops the run (for tests of settings that must be
+    refused before any data work)."""
+    from sir_pyg.data.datamodule import DemoDataModule
+
+    calls: list[str] = []
+
+    def refuse(name: str) -> Callable[..., None]:
+        def hook(*args: object, **kwargs: object) -> None:
+            calls.append(name)
+            raise AssertionError(f"{name} ran for a refused setting")
+
+        return hook
+
+    monkeypatch.setattr(DemoDataModule, "prepare_data", refuse("prepare_data"))
+    monkeypatch.setattr(DemoDataModule, "setup", refuse("setup"))
+    for stage in ("collect_demos", "pretrain_encoders", "build_cache"):  # what the CLI calls
+        monkeypatch.setattr(f"sir_pyg.pipeline.{stage}", refuse(stage))
+    return calls

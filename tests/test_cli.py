@@ -7,7 +7,6 @@ from __future__ import annotations
 import logging
 import subprocess
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -100,26 +99,6 @@ def plain_argv(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.setattr(sys, "argv", ["lightning"])
     monkeypatch.delenv("SIR_DEBUG", raising=False)
     monkeypatch.chdir(tmp_path)
-
-
-@pytest.fixture
-def data_work(monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """The stages that would collect, pre-train or build the cache, and the data module's
-    hooks: a call is recorded and stops the run."""
-    calls: list[str] = []
-
-    def refuse(name: str) -> Callable[..., None]:
-        def hook(self: DemoDataModule, *args: object, **kwargs: object) -> None:
-            calls.append(name)
-            raise AssertionError(f"DemoDataModule.{name} ran for a refused setting")
-
-        return hook
-
-    monkeypatch.setattr(DemoDataModule, "prepare_data", refuse("prepare_data"))
-    monkeypatch.setattr(DemoDataModule, "setup", refuse("setup"))
-    for stage in ("collect_demos", "pretrain_encoders", "build_cache"):  # what the CLI calls
-        monkeypatch.setattr(f"sir_pyg.pipeline.{stage}", refuse(stage))
-    return calls
 
 
 @pytest.mark.parametrize("case", sorted(REFUSED))

@@ -8,6 +8,7 @@ two parts together). Entry-point modules (``__main__``) are left out: nothing im
 from __future__ import annotations
 
 import ast
+import itertools
 from collections import defaultdict
 from pathlib import Path
 
@@ -90,7 +91,7 @@ def find_cycle(graph: dict[str, dict[str, list[str]]]) -> list[str] | None:
         stack.append(node)
         for nxt in sorted(graph.get(node, {})):
             if state.get(nxt) == 1:
-                return stack[stack.index(nxt) :] + [nxt]
+                return [*stack[stack.index(nxt) :], nxt]
             if nxt not in state and (cycle := visit(nxt)) is not None:
                 return cycle
         stack.pop()
@@ -107,7 +108,7 @@ def test_no_import_cycle_between_parts() -> None:
     graph = part_graph()
     cycle = find_cycle(graph)
     if cycle is not None:
-        hops = [f"{a} -> {b} ({graph[a][b][0]})" for a, b in zip(cycle, cycle[1:])]
+        hops = [f"{a} -> {b} ({graph[a][b][0]})" for a, b in itertools.pairwise(cycle)]
         pytest.fail("import cycle: " + "; ".join(hops))
 
 

@@ -33,7 +33,7 @@ runs after every step, and the one it asks when a step raised; it returns an
 from __future__ import annotations
 
 import inspect
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple, Protocol, runtime_checkable
 
@@ -259,8 +259,13 @@ class EnvFactory(Protocol):
         ...
 
 
+class _HasFamily(Protocol):
+    @property
+    def family(self) -> str: ...
+
+
 def resolve_task_names(
-    catalog: Mapping[str, TaskInfo], names: str | Sequence[str], what: str = "tasks"
+    catalog: Mapping[str, _HasFamily], names: str | Iterable[str], what: str = "tasks"
 ) -> list[str]:
     """Task ids of ``catalog`` from ids, family names (their tasks, sorted) and ``"all"``.
 

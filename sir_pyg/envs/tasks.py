@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sir_pyg.envs.protocol import resolve_task_names
 from sir_pyg.envs.scene import GRIPPER, ROBOT, SCENE_MARKS, SCENE_OBJECTS
 
 if TYPE_CHECKING:
@@ -215,21 +216,4 @@ def resolve_tasks(names: str | Iterable[str], what: str = "tasks") -> list[str]:
     Raises:
         ValueError: no name, or an unknown one (listing the families and tasks).
     """
-    items = [names] if isinstance(names, str) else list(names)
-    if not items:
-        raise ValueError(f"{what}: give at least one task id, family name or 'all'")
-    out: list[str] = []
-    for name in items:
-        if name == "all":
-            ids = sorted(TASKS)
-        elif name in FAMILIES:
-            ids = sorted(t for t, spec in TASKS.items() if spec.family == name)
-        elif name in TASKS:
-            ids = [name]
-        else:
-            raise ValueError(
-                f"{what}: unknown task or family {name!r}; families: {sorted(FAMILIES)}, "
-                f"tasks: {sorted(TASKS)}"
-            )
-        out.extend(t for t in ids if t not in out)
-    return out
+    return resolve_task_names(TASKS, names, what)

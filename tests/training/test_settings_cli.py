@@ -6,7 +6,6 @@ head inherits nothing of the other head's settings."""
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +14,6 @@ import torch
 import yaml
 
 from sir_pyg.cli import SirCLI, main
-from sir_pyg.data.datamodule import DemoDataModule
 from sir_pyg.policies import BCTransformerHead, DiffusionHead
 from sir_pyg.policies.settings import (
     SETTINGS_KEYS,
@@ -121,26 +119,6 @@ def plain_argv(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     monkeypatch.setattr(sys, "argv", ["lightning"])
     monkeypatch.delenv("SIR_DEBUG", raising=False)
     monkeypatch.chdir(tmp_path)
-
-
-@pytest.fixture
-def data_work(monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """The stages that would collect, pre-train or build the cache, and the data module's
-    hooks: a call is recorded and stops the run."""
-    calls: list[str] = []
-
-    def refuse(name: str) -> Callable[..., None]:
-        def hook(*args: object, **kwargs: object) -> None:
-            calls.append(name)
-            raise AssertionError(f"{name} ran for a refused setting")
-
-        return hook
-
-    monkeypatch.setattr(DemoDataModule, "prepare_data", refuse("prepare_data"))
-    monkeypatch.setattr(DemoDataModule, "setup", refuse("setup"))
-    for stage in ("collect_demos", "pretrain_encoders", "build_cache"):  # what the CLI calls
-        monkeypatch.setattr(f"sir_pyg.pipeline.{stage}", refuse(stage))
-    return calls
 
 
 def _refusal(args: list[str], capfd: pytest.CaptureFixture[str]) -> str:
