@@ -3,11 +3,11 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
-EXTRAS ?= dev,text,clip,sim
+EXTRAS ?= dev,text,clip,sim,suite
 STAMP := $(VENV)/.sir_pyg-installed-$(EXTRAS)
 PYTEST_ARGS ?=
 
-.PHONY: venv system test test-all lint typecheck bench train clean
+.PHONY: venv system test test-all lint typecheck bench bench-suite train clean
 
 # A new venv holds torch's CUDA build for this platform (7.4 GB measured): refuse to start
 # one on a disk that cannot take it, instead of failing deep inside pip with ENOSPC.
@@ -60,6 +60,12 @@ typecheck: $(STAMP)
 # SparseGATv2 vs PyG GATv2Conv (forward+backward); writes benchmarks/results/*.json.
 bench: $(STAMP)
 	$(PY) benchmarks/bench_sparse_gatv2.py $(BENCH_ARGS)
+
+# The benchmarks suite (benchmarks/suite): the paper's experiments, cell by cell; re-run
+# to resume (a finished cell is never recomputed). `python -m benchmarks.suite status`.
+SUITE_PROFILE ?= quick
+bench-suite: $(STAMP)
+	OMP_WAIT_POLICY=PASSIVE $(PY) -m benchmarks.suite run --profile $(SUITE_PROFILE) $(SUITE_ARGS)
 
 # The main job: collects the demos (scripted experts), pre-trains the crop encoder, builds
 # the scene-graph cache, trains SIR and prints the final rollout success (trained vs

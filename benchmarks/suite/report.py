@@ -1,0 +1,404 @@
+"""The suite's tables, comparisons and figures, from the per-cell JSON on disk.
+
+Success cells are pooled over training seeds: rate, episodes and the Wilson 95 % interval
+of the pooled counts (:func:`sir_pyg.statistics.pooled_wilson`), with each seed's rate
+beside. A comparison of two rows is a paired difference over the episodes both ran (same
+task, evaluation seed, distractor setting and training-seed index), with a bootstrap
+interval that resamples training seeds, then episodes
+(:func:`sir_pyg.statistics.paired_difference`); "not distinguishable at this N" where the
+interval holds 0. The drop under distractors pairs each model's episode with and without
+distractors on the same task and seed.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, cast
+
+from benchmarks.suite.cells import REPO, read_json
+from benchmarks.suite.profiles import EXPERIMENTS, ROWS, Profile
+from sir_pyg.statistics import Interval, PairedDifference, paired_difference, pooled_wilson
+
+__all__ = ["COMPARISONS", "SuiteResults", "load_results", "write_report"]
+
+#: The paper's comparisons, per experiment: (a, b) is reported as rate(a) − rate(b).
+COMPARISONS: dict[str, tuple[tuple[str, str], ...]] = {
+    "main": (("sir_l1", "fc_graph"), ("sir_l1", "image"), ("sir_bce", "fc_graph"),
+             ("sir_bce", "image"), ("sir_bce", "sir_l1")),
+    "sparsification": (("sir_l1", "topk"), ("sir_bce", "topk"), ("sir_l1", "threshold"),
+                       ("topk", "random")),
+    "features": (("sir_l1", "label_box"), ("sir_l1", "fusion"), ("sir_l1", "points"),
+                 ("sir_l1", "pointcloud")),
+    "bc_transformer": (("bc_sir", "bc_topk"), ("bc_sir", "bc_image")),
+    "fidelity": (("sir_proprio", "sir_l1"), ("sir_shared", "sir_l1"), ("sir_bce", "sir_l1")),
+}  # fmt: skip
+
+#: A distractor setting: ``0`` (none) or ``"3-9"`` (the paper's protocol).
+Setting = int | str
+
+
+def _seed_index(key: Hashable) -> Hashable:
+    """The training-seed index of an episode key (the bootstrap's cluster)."""
+    return cast(tuple[Any, ...], key)[0]
+
+
+def _setting(distractors: int) -> Setting:
+    return 0 if distractors == 0 else "3-9"
+
+
+@dataclass(frozen=True)
+class SuiteResults:
+    """Every done cell's metrics of one profile: ``cells[(row, seed)]``."""
+
+    cells: dict[tuple[str, int], dict[str, Any]]
+
+    def rows(self) -> list[str]:
+        return sorted({r for r, _ in self.cells})
+
+    def seeds(self, row: str) -> list[int]:
+        return sorted(s for r, s in self.cells if r == row)
+
+    def outcomes(self, row: str) -> dict[tuple[int, str, int, Setting], bool]:
+        """``(seed index, task, evaluation seed, setting)`` → success; the seed index (not
+        the seed) pairs rows trained with the same number of seeds."""
+        out = {}
+        for i, seed in enumerate(self.seeds(row)):
+            for ep in self.cells[(row, seed)]["episodes"]:
+                key = (i, ep["task"], int(ep["eval_seed"]), _setting(int(ep["distractors"])))
+                out[key] = bool(ep["success"])
+        return out
+
+    def rate(
+        self, row: str, setting: Setting = 0, family: str | None = None
+    ) -> tuple[Interval, dict[int, float]] | None:
+        """Pooled Wilson interval of ``row`` (over its seeds and the family's tasks, or all
+        tasks) and each seed's rate; ``None`` without episodes."""
+        per_seed: dict[int, tuple[int, int]] = {}
+        for seed in self.seeds(row):
+            eps = [
+                e
+                for e in self.cells[(row, seed)]["episodes"]
+                if _setting(int(e["distractors"])) == setting
+                and (family is None or e["family"] == family)
+            ]
+            if eps:
+                per_seed[seed] = (sum(bool(e["success"]) for e in eps), len(eps))
+        if not per_seed:
+            return None
+        return pooled_wilson(per_seed), {s: k / n for s, (k, n) in per_seed.items()}
+
+    def families(self) -> list[str]:
+        return sorted(
+            {e["family"] for m in self.cells.values() for e in m["episodes"]},
+            key=lambda f: (
+                ("lift", "stack", "place", "topple", f).index(f)
+                if f in ("lift", "stack", "place", "topple")
+                else 4
+            ),
+        )
+
+    def compare(self, a: str, b: str, setting: Setting = 0) -> PairedDifference | None:
+        """rate(a) − rate(b) on the shared episodes of ``setting``; ``None`` when a row has
+        no results."""
+        if not self.seeds(a) or not self.seeds(b):
+            return None
+        oa: dict[Hashable, bool] = {k: v for k, v in self.outcomes(a).items() if k[3] == setting}
+        ob: dict[Hashable, bool] = {k: v for k, v in self.outcomes(b).items() if k[3] == setting}
+        if not set(oa) & set(ob):
+            return None
+        return paired_difference(
+            oa, ob, name_a=ROWS[a].label, name_b=ROWS[b].label, cluster=_seed_index
+        )
+
+    def drop(self, row: str) -> PairedDifference | None:
+        """rate without − rate with distractors, paired by (seed, task, evaluation seed)."""
+        o = self.outcomes(row)
+        clean: dict[Hashable, bool] = {k[:3]: v for k, v in o.items() if k[3] == 0}
+        with_d: dict[Hashable, bool] = {k[:3]: v for k, v in o.items() if k[3] == "3-9"}
+        if not set(clean) & set(with_d):
+            return None
+        label = ROWS[row].label
+        return paired_difference(
+            clean,
+            with_d,
+            name_a=f"{label} (0)",
+            name_b=f"{label} (3-9)",
+            cluster=_seed_index,
+        )
+
+
+def load_results(folder: Path, profile: str) -> SuiteResults:
+    """The per-cell JSON files in ``folder`` (``<row>_seed<k>.json``).
+
+    Raises:
+        ValueError: a file that is not a cell of ``profile`` or of a known row (named).
+    """
+    cells: dict[tuple[str, int], dict[str, Any]] = {}
+    for path in sorted(Path(folder).glob("*_seed*.json")):
+        data = read_json(path)
+        if not isinstance(data, dict) or "episodes" not in data or "row" not in data:
+            raise ValueError(f"{path}: not a suite cell's metrics (no 'row'/'episodes')")
+        if data.get("profile") != profile:
+            raise ValueError(f"{path}: a cell of profile {data.get('profile')!r}, not {profile!r}")
+        if data["row"] not in ROWS:
+            raise ValueError(f"{path}: unknown row {data['row']!r}; rows: {sorted(ROWS)}")
+        cells[(str(data["row"]), int(data["seed"]))] = data
+    return SuiteResults(cells)
+
+
+# -- markdown ----------------------------------------------------------------------------------
+def _cell_text(found: tuple[Interval, dict[int, float]] | None) -> str:
+    if found is None:
+        return "–"
+    iv, per_seed = found
+    seeds = " / ".join(f"{100 * r:.0f}" for r in per_seed.values())
+    return f"{iv.format(decimals=1)} <br><sub>seeds {seeds}</sub>"
+
+
+def success_table(results: SuiteResults, rows: Sequence[str], setting: Setting = 0) -> str:
+    fams = results.families()
+    head = "| model | " + " | ".join(fams) + " | all |"
+    lines = [head, "|---|" + "---|" * (len(fams) + 1)]
+    for row in rows:
+        cells = [_cell_text(results.rate(row, setting, f)) for f in fams]
+        cells.append(_cell_text(results.rate(row, setting)))
+        lines.append(f"| {ROWS[row].label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _comparisons(results: SuiteResults, pairs: Sequence[tuple[str, str]]) -> list[str]:
+    out = []
+    for a, b in pairs:
+        diff = results.compare(a, b)
+        if diff is not None:
+            out.append(f"- {diff.text()}")
+    return out
+
+
+def distractor_table(results: SuiteResults, rows: Sequence[str]) -> str:
+    lines = ["| model | 0 distractors | 3-9 distractors | drop (0 − 3-9) |", "|---|---|---|---|"]
+    for row in rows:
+        drop = results.drop(row)
+        text = "–"
+        if drop is not None:
+            iv = drop.interval
+            text = f"{100 * iv.estimate:+.1f} pp [{100 * iv.low:+.1f}, {100 * iv.high:+.1f}]" + (
+                "" if drop.distinguishable() else " (not distinguishable)"
+            )
+        lines.append(
+            f"| {ROWS[row].label} | {_cell_text(results.rate(row, 0))} | "
+            f"{_cell_text(results.rate(row, '3-9'))} | {text} |"
+        )
+    return "\n".join(lines)
+
+
+def _mean(values: list[float | None], weights: list[int]) -> float | None:
+    pairs = [(v, w) for v, w in zip(values, weights) if v is not None and w > 0]
+    if not pairs:
+        return None
+    return sum(v * w for v, w in pairs) / sum(w for _, w in pairs)
+
+
+def explanation_table(results: SuiteResults, rows: Sequence[str]) -> str:
+    keys = (
+        ("kept_fraction", "kept nodes"),
+        ("consistency_mean", "C_expl"),
+        ("precision", "precision"),
+        ("recall", "recall"),
+        ("distractor_entry_rate", "distractor entry"),
+        ("instructed_drop_rate", "instructed dropped"),
+    )
+    lines = [
+        "| model | distractors | seed | " + " | ".join(k[1] for k in keys) + " |",
+        "|---|---|---|" + "---|" * len(keys),
+    ]
+    for row in rows:
+        for setting in (0, "3-9"):
+            for seed in results.seeds(row):
+                ms = [
+                    m
+                    for m in results.cells[(row, seed)].get("explanations", [])
+                    if _setting(int(m["distractors"])) == setting
+                ]
+                if not ms:
+                    continue
+                weights = [int(m["scene_graphs"]) for m in ms]
+                vals = [_mean([m[k] for m in ms], weights) for k, _ in keys]
+                text = ["–" if v is None else f"{v:.2f}" for v in vals]
+                cells = " | ".join(text)
+                lines.append(f"| {ROWS[row].label} | {setting} | {seed} | {cells} |")
+    return "\n".join(lines)
+
+
+def top_nodes_table(results: SuiteResults, row: str) -> str:
+    seeds = results.seeds(row)
+    if not seeds:
+        return ""
+    top = results.cells[(row, seeds[0])].get("top_nodes", {})
+    lines = ["| task | view | five most relevant nodes (p) |", "|---|---|---|"]
+    for task in sorted(top):
+        for view, nodes in top[task].items():
+            text = ", ".join(f"{n} {p:.2f}" for n, p in nodes)
+            lines.append(f"| {task} | {view} | {text} |")
+    return "\n".join(lines)
+
+
+def _header(results: SuiteResults, rows: Sequence[str]) -> str:
+    ms = [m for (r, _), m in results.cells.items() if r in rows]
+    if not ms:
+        return "_Not run yet._"
+    commits = sorted({m.get("commit", "?") for m in ms})
+    machines = sorted({m.get("machine", "?") for m in ms})
+    wall = sum(sum(m.get("wall_s", {}).values()) for m in ms)
+    done = len(ms)
+    return (
+        f"{done} cells; commit {', '.join(commits)}; machine {'; '.join(machines)}; "
+        f"wall time {wall / 3600:.2f} h (training + evaluation, summed over cells)."
+    )
+
+
+def render_markdown(profile: Profile, experiments: Sequence[str], results: SuiteResults) -> str:
+    """``docs/results.md``: one section per experiment."""
+    out = [
+        f"# Benchmarks suite: profile `{profile.name}`",
+        "",
+        "Generated by `python -m benchmarks.suite report --profile "
+        f"{profile.name}` from `benchmarks/results/suite/{profile.name}/` (made by "
+        f"`python -m benchmarks.suite run --profile {profile.name}`; `make bench-suite`).",
+        "",
+        f"Profile: {len(profile.tasks)} instructions ({', '.join(profile.tasks)}); "
+        f"{profile.demos_per_task} demos per task; {profile.epochs} epochs "
+        f"({profile.image_epochs} for image rows); training seeds {list(profile.seeds)}; "
+        f"{profile.episodes} evaluation episodes per (task, seed, distractor setting), "
+        "evaluation seeds disjoint from the collection's, the same for every row.",
+        "",
+        "A cell: success in percent, Wilson 95 % interval of the episodes pooled over the "
+        "training seeds, (n = episodes), and each seed's rate. A comparison: the paired "
+        "difference in percentage points with a bootstrap 95 % interval (training seeds, "
+        "then episodes, resampled).",
+        "",
+    ]
+    for name in experiments:
+        exp = EXPERIMENTS[name]
+        rows = profile.experiment_rows(name)
+        out += [f"## {exp.title}", "", _header(results, rows), ""]
+        if name == "distractors":
+            out += [distractor_table(results, rows), ""]
+            continue
+        if name == "explanations":
+            out += [explanation_table(results, rows), ""]
+            for row in rows[:1]:
+                table = top_nodes_table(results, row)
+                if table:
+                    out += [f"Five most relevant nodes per task, {ROWS[row].label}, seed "
+                            f"{results.seeds(row)[0]}:", "", table, ""]  # fmt: skip
+            continue
+        out += [success_table(results, rows), ""]
+        lines = _comparisons(results, COMPARISONS.get(name, ()))
+        if lines:
+            out += ["Paired differences:", "", *lines, ""]
+        notes = [f"- {ROWS[r].label}: {ROWS[r].note}" for r in rows if ROWS[r].note]
+        if notes:
+            out += ["Rows:", "", *notes, ""]
+    return "\n".join(out).rstrip() + "\n"
+
+
+# -- figures -----------------------------------------------------------------------------------
+def success_figure(results: SuiteResults, rows: Sequence[str], title: str, path: Path) -> bool:
+    """Bars of each row's overall success with its interval; ``False`` without results."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    found = [(r, results.rate(r)) for r in rows]
+    found = [(r, f) for r, f in found if f is not None]
+    if not found:
+        return False
+    fig, ax = plt.subplots(figsize=(1.2 + 0.9 * len(found), 3.2))
+    for i, (_, f) in enumerate(found):
+        assert f is not None
+        iv = f[0]
+        ax.bar(i, 100 * iv.estimate, color="#4c72b0")
+        ax.errorbar(
+            i,
+            100 * iv.estimate,
+            yerr=[[100 * (iv.estimate - iv.low)], [100 * (iv.high - iv.estimate)]],
+            color="black",
+            capsize=4,
+        )
+        ax.scatter([i] * len(f[1]), [100 * v for v in f[1].values()], color="#dd8452", zorder=3)
+    ax.set_xticks(range(len(found)), [ROWS[r].label for r, _ in found], rotation=30, ha="right")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def write_report(
+    profile: Profile,
+    experiments: Sequence[str],
+    results_dir: Path,
+    doc: Path | None = None,
+    figures: Path | None = None,
+) -> Path:
+    """Write ``docs/results.md`` (or ``doc``), its figures and ``summary.json`` (the tables'
+    numbers) beside the per-cell JSON.
+
+    Returns:
+        The markdown file.
+    """
+    results = load_results(results_dir, profile.name)
+    doc = doc or REPO / "docs" / "results.md"
+    figures = figures or REPO / "docs" / "figures"
+    text = render_markdown(profile, experiments, results)
+    figs = []
+    for name in experiments:
+        if name in ("explanations",):
+            continue
+        rows = profile.experiment_rows(name)
+        path = figures / f"suite_{profile.name}_{name}.png"
+        if success_figure(results, rows, EXPERIMENTS[name].title, path):
+            figs.append((name, path))
+    if figs:
+        text += (
+            "\n## Figures\n\n"
+            + "\n".join(f"![{EXPERIMENTS[n].title}]({_relative(p, doc.parent)})" for n, p in figs)
+            + "\n"
+        )
+    doc.parent.mkdir(parents=True, exist_ok=True)
+    doc.write_text(text, encoding="utf-8")
+    summary: dict[str, Any] = {"profile": profile.name, "experiments": {}}
+    for name in experiments:
+        rows = profile.experiment_rows(name)
+        summary["experiments"][name] = {
+            "success": {
+                r: (found[0].to_dict() if (found := results.rate(r)) else None) for r in rows
+            },
+            "comparisons": [
+                d.to_dict()
+                for a, b in COMPARISONS.get(name, ())
+                if (d := results.compare(a, b)) is not None
+            ],
+            "drops": {
+                r: (d.to_dict() if (d := results.drop(r)) else None)
+                for r in rows
+                if EXPERIMENTS[name].distractors
+            },
+        }
+    (Path(results_dir) / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return doc
+
+
+def _relative(path: Path, base: Path) -> str:
+    try:
+        return str(path.resolve().relative_to(base.resolve()))
+    except ValueError:
+        return str(path)

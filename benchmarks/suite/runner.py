@@ -1,0 +1,500 @@
+"""Plans the suite's cells and runs them: one after another here, or as SLURM jobs through
+submitit.
+
+A cell runs in a process of its own (``python -m benchmarks.suite cell <dir>``): a plain
+``lightning fit`` of its row (a child process, resumed from ``last.ckpt``), then its
+evaluation episodes (appended to ``rollouts.jsonl``, resumed), then ``metrics.json``. The
+working directory of every cell is the profile's run directory, so the demos, pre-trained
+encoders and scene-graph caches (``data/`` there) are built once by the first cell that
+needs them and shared by the rest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from benchmarks.suite.cells import (
+    DONE,
+    FIT_DONE,
+    REPO,
+    Cell,
+    CellSpec,
+    atomic_write_json,
+    config_digests,
+    read_json,
+)
+from benchmarks.suite.profiles import (
+    EXPERIMENTS,
+    ROWS,
+    Profile,
+    distractor_count,
+)
+
+__all__ = [
+    "DATA_FILE",
+    "ROLLOUTS",
+    "LocalLauncher",
+    "SubmititLauncher",
+    "cell_metrics",
+    "execute_cell",
+    "export_metrics",
+    "plan_cells",
+    "prepare_data",
+    "run_cells",
+]
+
+#: The profile's demo file, relative to its run directory.
+DATA_FILE = "data/suite.hdf5"
+ROLLOUTS = "rollouts.jsonl"
+BASE_CONFIGS = ("conf/sir.yaml", "conf/suite/base.yaml")
+
+
+def _fit_args(profile: Profile, row_name: str, seed: int) -> list[str]:
+    row = ROWS[row_name]
+    configs = [*BASE_CONFIGS, *(f"conf/{c}" for c in row.configs)]
+    args: list[str] = []
+    for cfg in configs:
+        args += ["-c", cfg]
+    epochs = profile.image_epochs if row.kind == "image" else profile.epochs
+    args += [
+        "--seed_everything", str(seed),
+        "--trainer.default_root_dir", f"cells/{row_name}/seed{seed}",
+        "--trainer.max_epochs", str(epochs),
+        "--data.init_args.data_path", DATA_FILE,
+        "--collect.tasks", json.dumps(list(profile.tasks)),
+        "--collect.demos_per_task", str(profile.demos_per_task),
+        *profile.overrides,
+        *row.overrides,
+    ]  # fmt: skip
+    return args
+
+
+def _distractor_rows(profile: Profile) -> set[str]:
+    """Rows evaluated with distractors: those of the profile's distractor experiments (not
+    of the experiments selected for one run, so a cell's plan never depends on ``--only``)."""
+    return {
+        r
+        for e in profile.experiments
+        if EXPERIMENTS[e].distractors
+        for r in profile.experiment_rows(e)
+    }
+
+
+def plan_cells(profile: Profile, experiments: Sequence[str], root: Path) -> list[Cell]:
+    """The cells of ``experiments`` in ``profile``: one per (row, training seed), each row
+    once however many experiments share it, in experiment order."""
+    rows = list(dict.fromkeys(r for e in experiments for r in profile.experiment_rows(e)))
+    with_distractors = _distractor_rows(profile)
+    eval_seeds = tuple(range(profile.episodes))
+    cells = []
+    for row in rows:
+        plan: dict[int, tuple[int, ...]] = {0: eval_seeds}
+        if row in with_distractors:
+            for s in eval_seeds:
+                count = distractor_count(s)
+                plan[count] = (*plan.get(count, ()), s)
+        configs = [*BASE_CONFIGS, *(f"conf/{c}" for c in ROWS[row].configs)]
+        for seed in profile.seeds:
+            spec = CellSpec(
+                profile=profile.name,
+                row=row,
+                seed=seed,
+                fit_args=tuple(_fit_args(profile, row, seed)),
+                configs=config_digests(configs),
+                tasks=profile.tasks,
+                eval_seeds=eval_seeds,
+                distractor_seeds=plan,
+                eval_workers=profile.eval_workers,
+                timeout=profile.cell_timeout,
+            )
+            cells.append(Cell(root, spec))
+    return cells
+
+
+# -- one cell ----------------------------------------------------------------------------------
+def _commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _machine() -> str:
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores"
+
+
+def _lightning() -> list[str]:
+    script = Path(sys.executable).with_name("lightning")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "sir_pyg"]
+
+
+def _fit(cell: Cell, deadline: float) -> None:
+    spec = cell.spec
+    args = [a if not a.startswith("conf/") else str(REPO / a) for a in spec.fit_args]
+    cmd = [*_lightning(), "fit", *args, "--ckpt_path", "last"]
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    with open(cell.path("fit.log"), "ab") as log:
+        log.write(f"\n$ {' '.join(cmd)}\n".encode())
+        log.flush()
+        proc = subprocess.Popen(
+            cmd, cwd=cell.root, stdout=log, stderr=subprocess.STDOUT, env=env,
+            start_new_session=True,
+        )  # fmt: skip
+        try:
+            code = proc.wait(timeout=max(1.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            raise TimeoutError(
+                f"training ran past the cell's {spec.timeout:.0f} s; last.ckpt is kept and a "
+                "rerun resumes from it"
+            ) from None
+        except BaseException:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait()
+            raise
+    if code != 0:
+        tail = cell.path("fit.log").read_text(errors="replace").strip().splitlines()[-15:]
+        raise RuntimeError(f"lightning fit exited with {code}:\n" + "\n".join(tail))
+    cell.path(FIT_DONE).write_text(f"{time.time()}\n")
+
+
+def _evaluate(cell: Cell) -> None:
+    from sir_pyg.pipeline.evaluate import evaluate_checkpoint
+
+    spec = cell.spec
+    ckpt = cell.dir / "checkpoints" / "last.ckpt"
+    if not ckpt.is_file():
+        raise FileNotFoundError(f"{ckpt}: the training wrote no last.ckpt")
+    for count, seeds in sorted(spec.distractor_seeds.items()):
+        evaluate_checkpoint(
+            ckpt,
+            cell.path(ROLLOUTS),
+            tasks=list(spec.tasks),
+            episodes=len(seeds),
+            seeds=list(seeds),
+            distractors=count,
+            workers=spec.eval_workers,
+            model=spec.row,
+            train_seed=spec.seed,
+            progress=False,
+        )
+
+
+def cell_metrics(cell: Cell, wall: dict[str, float]) -> dict[str, Any]:
+    """The cell's results from its rollouts: every episode's outcome (the statistics pair
+    rows by episode) and the explanation metrics of the recorded sub-graphs."""
+    from sir_pyg.explain.metrics import explanation_metrics, top_nodes_by_task
+    from sir_pyg.explain.records import load_records
+
+    records = load_records(cell.path(ROLLOUTS))
+    expected = sum(len(s) for s in cell.spec.distractor_seeds.values()) * len(cell.spec.tasks)
+    if len(records) != expected:
+        raise RuntimeError(
+            f"{cell.path(ROLLOUTS)} holds {len(records)} episodes, the plan {expected}"
+        )
+    episodes = [
+        {
+            "task": r.task,
+            "family": r.family,
+            "eval_seed": r.seed,
+            "distractors": r.distractors,
+            "success": bool(r.success),
+            "failure": r.failure,
+            "steps": r.steps,
+        }
+        for r in sorted(records, key=lambda r: (r.task, r.distractors, r.seed))
+    ]
+    top = top_nodes_by_task(records)
+    return {
+        "profile": cell.spec.profile,
+        "row": cell.spec.row,
+        "label": ROWS[cell.spec.row].label,
+        "seed": cell.spec.seed,
+        "fingerprint": cell.spec.fingerprint(),
+        "commit": _commit(),
+        "machine": _machine(),
+        "wall_s": wall,
+        "episodes": episodes,
+        "explanations": [m.to_dict() for m in explanation_metrics(records)],
+        "top_nodes": {task: views for (_, task), views in top.items()},
+    }
+
+
+def execute_cell(cell_dir: Path) -> dict[str, Any]:
+    """Run the cell in ``cell_dir`` to its end (the body of ``python -m benchmarks.suite
+    cell``, and of a submitit job): fit unless done, evaluate, write ``metrics.json``.
+
+    A failure is recorded in ``failed.json`` (stage and reason) and re-raised.
+    """
+    cell_dir = Path(cell_dir)
+    spec = CellSpec.from_dict(read_json(cell_dir / "spec.json"))
+    cell = Cell(cell_dir.parents[2], spec)
+    if cell.state() == "done":
+        return cell.metrics()
+    cell.claim()
+    stage, wall = "fit", {}
+    deadline = time.monotonic() + spec.timeout
+    try:
+        start = time.monotonic()
+        if not cell.path(FIT_DONE).exists():
+            _fit(cell, deadline)
+        wall["fit"] = time.monotonic() - start
+        stage, start = "evaluate", time.monotonic()
+        _evaluate(cell)
+        wall["evaluate"] = time.monotonic() - start
+        stage = "metrics"
+        metrics = cell_metrics(cell, wall)
+        atomic_write_json(cell.path(DONE), metrics)
+        return metrics
+    except BaseException as err:
+        reason = "interrupted" if isinstance(err, KeyboardInterrupt) else f"{err}"
+        if not isinstance(err, (KeyboardInterrupt, TimeoutError, RuntimeError)):
+            reason = f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=8)}"
+        cell.fail(stage, reason)
+        raise
+    finally:
+        cell.release()
+
+
+def export_metrics(cell: Cell, results: Path) -> Path:
+    """Copy a done cell's ``metrics.json`` to ``<results>/<row>_seed<k>.json`` (the raw
+    per-cell JSON kept in git)."""
+    out = results / f"{cell.spec.row}_seed{cell.spec.seed}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(cell.path(DONE), out)
+    return out
+
+
+# -- many cells --------------------------------------------------------------------------------
+def _child_env() -> dict[str, str]:
+    env = {**os.environ}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    return env
+
+
+def _record_death(cell: Cell, code: int | str) -> None:
+    """Record a cell whose process ended without writing its own result."""
+    if cell.state() in ("failed", "done"):
+        return
+    log = cell.path("cell.log")
+    tail = log.read_text(errors="replace").strip().splitlines()[-10:] if log.exists() else []
+    cell.fail("cell", f"the cell process ended with {code}:\n" + "\n".join(tail))
+
+
+class LocalLauncher:
+    """Runs the cells one after another, each in a child process of this machine."""
+
+    def run(self, cells: Sequence[Cell], advance: Callable[[Cell], None]) -> None:
+        for cell in cells:
+            cell.dir.mkdir(parents=True, exist_ok=True)
+            with open(cell.path("cell.log"), "ab") as log:
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "benchmarks.suite", "cell", str(cell.dir)],
+                    cwd=REPO, env=_child_env(), stdout=log, stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                )  # fmt: skip
+                try:
+                    code: int | str = proc.wait(timeout=cell.spec.timeout * 2 + 600)
+                except subprocess.TimeoutExpired:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait()
+                    code = "a kill past twice the cell's timeout"
+                except BaseException:
+                    # Ctrl-C: the cell writes failed.json ("interrupted") and keeps last.ckpt.
+                    os.killpg(proc.pid, signal.SIGINT)
+                    try:
+                        proc.wait(timeout=60)
+                    except subprocess.TimeoutExpired:
+                        os.killpg(proc.pid, signal.SIGKILL)
+                    raise
+            if code != 0:
+                _record_death(cell, code)
+            advance(cell)
+
+    def __repr__(self) -> str:
+        return "LocalLauncher()"
+
+
+class SubmititLauncher:
+    """Submits each cell as one job through submitit (SLURM, or its local executor).
+
+    Before submitting, the data stages of every row run here, one after another, so the
+    jobs find the shared demos, encoders and caches and never build them twice at once.
+
+    Args:
+        folder: submitit's log folder.
+        partition: SLURM partition. (default: ``None``)
+        gpus_per_cell: GPUs per job (DDP inside a cell). (default: ``0``)
+        cpus_per_cell: CPUs per job. (default: ``2``)
+        timeout_min: minutes per job. (default: ``60``)
+        cluster: ``None`` (submitit picks SLURM where it is), ``"local"`` or ``"debug"``.
+            (default: ``None``)
+        prepare: run the data stages before submitting. (default: ``True``)
+        function: what a job runs with the cell's directory. (default:
+            :func:`execute_cell`)
+    """
+
+    def __init__(
+        self,
+        folder: Path,
+        partition: str | None = None,
+        gpus_per_cell: int = 0,
+        cpus_per_cell: int = 2,
+        timeout_min: int = 60,
+        cluster: str | None = None,
+        prepare: bool = True,
+        function: Callable[[Path], Any] | None = None,
+    ) -> None:
+        self.folder = Path(folder)
+        self.function = function or execute_cell
+        self.partition = partition
+        self.gpus_per_cell = int(gpus_per_cell)
+        self.cpus_per_cell = int(cpus_per_cell)
+        self.timeout_min = int(timeout_min)
+        self.cluster = cluster
+        self.prepare = prepare
+
+    def executor(self) -> Any:
+        try:
+            import submitit
+        except ImportError as err:  # pragma: no cover - submitit is in the suite's extras
+            raise RuntimeError("--launcher submitit needs submitit (pip install submitit)") from err
+        ex = submitit.AutoExecutor(folder=str(self.folder), cluster=self.cluster)
+        params: dict[str, Any] = {"timeout_min": self.timeout_min, "name": "sir_pyg-suite"}
+        if ex.cluster == "slurm":
+            params.update(
+                slurm_partition=self.partition,
+                slurm_gpus_per_node=self.gpus_per_cell or None,
+                slurm_cpus_per_task=self.cpus_per_cell,
+            )
+        ex.update_parameters(**{k: v for k, v in params.items() if v is not None})
+        return ex
+
+    def run(self, cells: Sequence[Cell], advance: Callable[[Cell], None]) -> None:
+        if self.prepare:
+            prepare_data(cells)
+        ex = self.executor()
+        for cell in cells:
+            cell.dir.mkdir(parents=True, exist_ok=True)
+        jobs = [(cell, ex.submit(self.function, cell.dir)) for cell in cells]
+        for cell, job in jobs:
+            try:
+                job.result()
+            except Exception as err:  # the job's own failure is in failed.json
+                _record_death(cell, f"job {job.job_id}: {type(err).__name__}: {err}")
+            advance(cell)
+
+    def __repr__(self) -> str:
+        return (
+            f"SubmititLauncher(partition={self.partition!r}, gpus_per_cell="
+            f"{self.gpus_per_cell}, cluster={self.cluster!r})"
+        )
+
+
+def prepare_data(cells: Sequence[Cell]) -> None:
+    """Collect the demos, pre-train the encoders and build the scene-graph cache of each
+    row (``python -m sir_pyg.pipeline cache``), once per row, one after another.
+
+    Raises:
+        RuntimeError: a stage failed (the message has the end of its output).
+    """
+    seen: set[str] = set()
+    for cell in cells:
+        if cell.spec.row in seen:
+            continue
+        seen.add(cell.spec.row)
+        args = [a if not a.startswith("conf/") else str(REPO / a) for a in cell.spec.fit_args]
+        cell.root.mkdir(parents=True, exist_ok=True)
+        proc = subprocess.run(
+            [sys.executable, "-m", "sir_pyg.pipeline", "cache", *args],
+            cwd=cell.root, env=_child_env(), capture_output=True, text=True, check=False,
+        )  # fmt: skip
+        if proc.returncode != 0:
+            raise RuntimeError(
+                f"the data stages of row {cell.spec.row} failed ({proc.returncode}):\n"
+                + "\n".join((proc.stdout + proc.stderr).strip().splitlines()[-15:])
+            )
+
+
+def run_cells(
+    cells: Sequence[Cell],
+    results: Path,
+    launcher: LocalLauncher | SubmititLauncher | None = None,
+    progress: bool = True,
+) -> dict[str, str]:
+    """Run every cell that is not done; a failed one is tried again (once per call), its
+    failure kept when it fails again, and the suite goes on.
+
+    Args:
+        cells: the planned cells.
+        results: where done cells' metrics are exported (:func:`export_metrics`).
+        launcher: how cells run. (default: :class:`LocalLauncher`)
+        progress: a bar over the cells, with the cell running, elapsed and time left.
+
+    Returns:
+        cell name → state after the run.
+
+    Raises:
+        CellConfigError: a cell directory was made with another config (checked for every
+            cell before any runs).
+    """
+    from sir_pyg.progress import progress_bar
+
+    launcher = launcher or LocalLauncher()
+    for cell in cells:
+        cell.check_spec()
+        if not cell.path("spec.json").exists():
+            cell.dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(
+                cell.path("spec.json"),
+                {**cell.spec.to_dict(), "fingerprint": cell.spec.fingerprint()},
+            )
+    todo = [c for c in cells if c.state() in ("missing", "failed")]
+    bar = progress_bar(total=len(todo), desc="cells", unit="cell", enabled=progress)
+    if todo:
+        bar.set_postfix_str(todo[0].name)
+
+    def advance(cell: Cell) -> None:
+        bar.update(1)
+        i = todo.index(cell) + 1
+        bar.set_postfix_str(todo[i].name if i < len(todo) else "")
+        if cell.state() == "done":
+            export_metrics(cell, results)
+
+    try:
+        launcher.run(todo, advance)
+    finally:
+        bar.close()
+    states: dict[str, str] = {}
+    for cell in cells:
+        states[cell.name] = cell.state()
+        if states[cell.name] == "done":
+            export_metrics(cell, results)
+    return states

@@ -1,0 +1,301 @@
+"""The benchmarks suite: its plan, cells that resume and refuse a changed config, the
+launchers (here and submitit's local executor), the report from a fixture of cell results,
+and the smoke profile end to end (slow)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from suite_fakes import fake_execute, fake_metrics  # noqa: E402
+
+from benchmarks.suite import profiles, report, runner  # noqa: E402
+from benchmarks.suite.__main__ import main as suite_main  # noqa: E402
+from benchmarks.suite.__main__ import status_table  # noqa: E402
+from benchmarks.suite.cells import Cell, CellConfigError, CellSpec, atomic_write_json  # noqa: E402
+from sir_pyg.envs.tasks import TASKS  # noqa: E402
+from sir_pyg.statistics import pooled_wilson  # noqa: E402
+
+SMOKE = profiles.get_profile("smoke")
+QUICK = profiles.get_profile("quick")
+
+
+# -- profiles ----------------------------------------------------------------------------------
+def test_every_row_config_exists_and_every_task_is_real() -> None:
+    for row in profiles.ROWS.values():
+        for cfg in row.configs:
+            assert (REPO / "conf" / cfg).is_file(), (row.name, cfg)
+    for exp in profiles.EXPERIMENTS.values():
+        assert set(exp.rows) <= set(profiles.ROWS), exp.name
+    for p in profiles.PROFILES.values():
+        assert set(p.tasks) <= set(TASKS), p.name
+
+
+def test_quick_profile_meets_the_protocol() -> None:
+    families = {t.split("_")[0] for t in QUICK.tasks}
+    assert len(QUICK.tasks) >= 12 and families == {"lift", "stack", "place", "topple"}
+    assert len(QUICK.seeds) == 2 and QUICK.episodes >= 8
+    for name in ("main", "sparsification", "distractors", "explanations"):
+        assert QUICK.experiment_rows(name) == profiles.EXPERIMENTS[name].rows
+    needed = {"label_box", "fusion", "points", "pointcloud"}
+    assert needed <= set(QUICK.experiment_rows("features"))
+
+
+def test_distractor_counts_follow_the_papers_range() -> None:
+    counts = [profiles.distractor_count(s) for s in range(14)]
+    assert set(counts) == set(range(3, 10)) and counts[:7] == counts[7:]
+
+
+def test_unknown_names_are_refused_by_name() -> None:
+    with pytest.raises(ValueError, match=r"unknown profile 'big'.*quick"):
+        profiles.get_profile("big")
+    with pytest.raises(ValueError, match=r"unknown experiments \['mian'\]"):
+        profiles.select_experiments(QUICK, ["mian"])
+    with pytest.raises(ValueError, match=r"rows \['sir'\] are not in experiment 'main'"):
+        profiles.Profile(
+            "x", tasks=("lift_red_cube",), demos_per_task=1, epochs=1, image_epochs=1,
+            episodes=1, seeds=(0,), experiments=("main",), rows={"main": ("sir",)},
+        )  # fmt: skip
+    assert profiles.select_experiments(QUICK, ["explanations"]) == ["explanations", "distractors"]
+
+
+# -- plan and cells ----------------------------------------------------------------------------
+def test_a_row_is_one_cell_per_seed_whatever_selects_it(tmp_path: Path) -> None:
+    alone = runner.plan_cells(QUICK, ["main"], tmp_path)
+    everything = runner.plan_cells(QUICK, list(QUICK.experiments), tmp_path)
+    assert len({c.name for c in everything}) == len(everything)
+    assert [c.name for c in alone] == [
+        f"{r}/seed{s}" for r in ("image", "fc_graph", "sir_l1", "sir_bce") for s in (0, 1)
+    ]
+    by_name = {c.name: c.spec.fingerprint() for c in everything}
+    # The plan of a cell never depends on --only: a later run reuses what an earlier made.
+    assert all(by_name[c.name] == c.spec.fingerprint() for c in alone)
+    image = alone[0].spec
+    assert set(image.distractor_seeds) == {0, *range(3, 10)}  # a distractors row
+    assert sorted(s for seeds in list(image.distractor_seeds.values())[1:] for s in seeds) == list(
+        range(QUICK.episodes)
+    )
+    label_box = next(c for c in everything if c.spec.row == "label_box").spec
+    assert set(label_box.distractor_seeds) == {0}  # in no distractor experiment
+    args = " ".join(image.fit_args)
+    assert "-c conf/sir.yaml -c conf/suite/base.yaml -c conf/baselines/image.yaml" in args
+    assert f"--trainer.max_epochs {QUICK.image_epochs}" in args
+    assert "--trainer.default_root_dir cells/image/seed0" in args
+
+
+def _cell(tmp_path: Path, row: str = "sir_l1", seed: int = 0) -> Cell:
+    (cell,) = [
+        c for c in runner.plan_cells(SMOKE, ["main"], tmp_path) if c.name == f"{row}/seed{seed}"
+    ]
+    return cell
+
+
+def test_cell_states_and_a_changed_config_is_refused(tmp_path: Path) -> None:
+    cell = _cell(tmp_path)
+    assert cell.state() == "missing"
+    cell.claim()
+    assert cell.state() == "running"
+    cell.release()
+    assert cell.state() == "missing"
+    atomic_write_json(cell.path("running.json"), {"pid": 2**22 + 7, "host": os.uname().nodename})
+    assert cell.state() == "missing"  # a dead process's record is stale
+    cell.fail("fit", "lightning fit exited with 1")
+    assert cell.state() == "failed" and cell.failure()["stage"] == "fit"
+    atomic_write_json(cell.path("metrics.json"), fake_metrics(cell.spec))
+    assert cell.state() == "done"
+
+    changed = CellSpec.from_dict({**cell.spec.to_dict(), "eval_seeds": [0, 1]})
+    with pytest.raises(CellConfigError, match=r"sir_l1/seed0 .*eval_seeds: \[0\] -> \[0, 1\]"):
+        Cell(tmp_path, changed).check_spec()
+    digests = {**cell.spec.configs, "conf/sir.yaml": "0" * 16}
+    with pytest.raises(CellConfigError, match=r"configs changed: \['conf/sir.yaml'\]"):
+        Cell(tmp_path, CellSpec.from_dict({**cell.spec.to_dict(), "configs": digests})).claim()
+    (cell.path("spec.json")).write_text("{")
+    with pytest.raises(ValueError, match=r"spec\.json: .*not valid JSON"):
+        cell.check_spec()
+
+
+class FakeLauncher:
+    """Runs cells in this process; ``fail`` rows fail, ``interrupt`` stops the run."""
+
+    def __init__(self, fail: set[str] = frozenset(), interrupt: str | None = None) -> None:
+        self.fail, self.interrupt, self.ran = set(fail), interrupt, []
+
+    def run(self, cells, advance) -> None:  # type: ignore[no-untyped-def]
+        for cell in cells:
+            if cell.spec.row == self.interrupt:
+                raise KeyboardInterrupt
+            self.ran.append(cell.name)
+            if cell.spec.row in self.fail:
+                cell.fail("fit", "loss diverged")
+            else:
+                atomic_write_json(cell.path("metrics.json"), fake_metrics(cell.spec))
+            advance(cell)
+
+
+def test_runs_resume_cell_by_cell_and_retry_only_failures(tmp_path: Path) -> None:
+    cells = runner.plan_cells(SMOKE, ["main"], tmp_path / "root")
+    results = tmp_path / "results"
+    with pytest.raises(KeyboardInterrupt):
+        runner.run_cells(cells, results, FakeLauncher(interrupt="sir_l1"), progress=False)
+    assert [c.state() for c in cells] == ["done", "done", "missing", "missing"]
+
+    launcher = FakeLauncher(fail={"sir_bce"})
+    states = runner.run_cells(cells, results, launcher, progress=False)
+    assert launcher.ran == ["sir_l1/seed0", "sir_bce/seed0"]  # nothing done is recomputed
+    assert states == {
+        "image/seed0": "done", "fc_graph/seed0": "done",
+        "sir_l1/seed0": "done", "sir_bce/seed0": "failed",
+    }  # fmt: skip
+    assert sorted(p.name for p in results.iterdir()) == [
+        "fc_graph_seed0.json", "image_seed0.json", "sir_l1_seed0.json",
+    ]  # fmt: skip
+    table = status_table(cells)
+    assert "| sir_bce/seed0 | failed | fit: loss diverged |" in table
+    assert "4 cells: 3 done, 1 failed" in table
+
+    again = FakeLauncher()
+    runner.run_cells(cells, results, again, progress=False)
+    assert again.ran == ["sir_bce/seed0"]
+
+
+def test_inside_a_cell_a_finished_training_is_not_repeated(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cell = _cell(tmp_path)
+    cell.dir.mkdir(parents=True)
+    atomic_write_json(cell.path("spec.json"), cell.spec.to_dict())
+    calls: list[str] = []
+
+    def fit(c: Cell, deadline: float) -> None:
+        calls.append("fit")
+        c.path("fit.done").write_text("1")
+
+    def evaluate(c: Cell) -> None:
+        calls.append("evaluate")
+        if calls.count("evaluate") == 1:
+            raise RuntimeError("a worker died twice")
+
+    monkeypatch.setattr(runner, "_fit", fit)
+    monkeypatch.setattr(runner, "_evaluate", evaluate)
+    monkeypatch.setattr(runner, "cell_metrics", lambda c, wall: fake_metrics(c.spec))
+    with pytest.raises(RuntimeError, match="a worker died twice"):
+        runner.execute_cell(cell.dir)
+    assert cell.state() == "failed" and cell.failure()["stage"] == "evaluate"
+    runner.execute_cell(cell.dir)
+    assert calls == ["fit", "evaluate", "evaluate"] and cell.state() == "done"
+    runner.execute_cell(cell.dir)  # done: nothing runs
+    assert len(calls) == 3
+
+
+def test_submitit_local_executor_runs_the_cells(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pytest.importorskip("submitit")
+    here = str(Path(__file__).resolve().parent)
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(REPO), here]))
+    cells = runner.plan_cells(SMOKE, ["bc_transformer"], tmp_path / "root")
+    launcher = runner.SubmititLauncher(
+        tmp_path / "submitit", cluster="local", prepare=False, timeout_min=5,
+        function=fake_execute,
+    )  # fmt: skip
+    states = runner.run_cells(cells, tmp_path / "results", launcher, progress=False)
+    assert set(states.values()) == {"done"}
+    for cell in cells:
+        assert json.loads(cell.path("job_ran").read_text()) == {"row": cell.spec.row}
+    assert len(list((tmp_path / "results").glob("*.json"))) == len(cells)
+
+
+# -- report ------------------------------------------------------------------------------------
+def _fixture(folder: Path, root: Path) -> dict[str, dict]:
+    """Two seeds of four rows with known outcomes (QUICK's plans)."""
+    folder.mkdir(parents=True)
+    out = {}
+    rates = {"image": 0.25, "fc_graph": 0.5, "sir_l1": 0.75, "sir_bce": 0.75}
+    for cell in runner.plan_cells(QUICK, ["main"], root):
+        m = fake_metrics(cell.spec, rate=rates[cell.spec.row], drop=0.25)
+        (folder / f"{cell.spec.row}_seed{cell.spec.seed}.json").write_text(json.dumps(m))
+        out[cell.name] = m
+    return out
+
+
+def test_report_tables_carry_episodes_and_intervals(tmp_path: Path) -> None:
+    data = _fixture(tmp_path / "res", tmp_path / "root")
+    results = report.load_results(tmp_path / "res", "quick")
+    found = results.rate("sir_l1")
+    assert found is not None
+    interval, per_seed = found
+    counts = {}
+    for seed in (0, 1):
+        eps = [e for e in data[f"sir_l1/seed{seed}"]["episodes"] if e["distractors"] == 0]
+        counts[seed] = (sum(e["success"] for e in eps), len(eps))
+    assert interval == pooled_wilson(counts)
+    assert interval.n == 2 * len(QUICK.tasks) * QUICK.episodes
+    assert per_seed == {s: k / n for s, (k, n) in counts.items()}
+
+    same = results.compare("sir_bce", "sir_l1")
+    assert same is not None and same.interval.estimate == 0 and not same.distinguishable()
+    better = results.compare("sir_l1", "image")
+    assert better is not None and better.interval.estimate > 0
+    drop = results.drop("image")
+    assert drop is not None and drop.interval.n == 2 * len(QUICK.tasks) * QUICK.episodes
+
+    doc = report.write_report(
+        QUICK, ["main", "distractors"], tmp_path / "res", doc=tmp_path / "results.md",
+        figures=tmp_path / "fig",
+    )  # fmt: skip
+    text = doc.read_text()
+    assert f"(n={interval.n})" in text and "± 0.0" not in text
+    assert "SIR (BCE) − SIR (L1, paper): 0.0 pp" in text
+    assert "not distinguishable at this N" in text
+    assert "| Image | " in text and "drop (0 − 3-9)" in text
+    assert (tmp_path / "fig" / "suite_quick_main.png").stat().st_size > 1000
+    summary = json.loads((tmp_path / "res" / "summary.json").read_text())
+    assert summary["experiments"]["main"]["success"]["sir_l1"]["n"] == interval.n
+
+
+def test_report_refuses_foreign_files(tmp_path: Path) -> None:
+    _fixture(tmp_path / "res", tmp_path / "root")
+    with pytest.raises(ValueError, match=r"a cell of profile 'quick', not 'smoke'"):
+        report.load_results(tmp_path / "res", "smoke")
+    (tmp_path / "res" / "x_seed0.json").write_text('{"row": "x", "episodes": []}')
+    with pytest.raises(ValueError, match=r"x_seed0\.json: a cell of profile None"):
+        report.load_results(tmp_path / "res", "quick")
+
+
+def test_command_line_errors_are_one_line(capsys: pytest.CaptureFixture[str]) -> None:
+    assert suite_main(["status", "--profile", "big"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "python -m benchmarks.suite status: error: unknown profile 'big'; profiles: "
+        "['paper', 'quick', 'smoke']"
+    ]
+    assert suite_main(["status", "--profile", "smoke", "--only", "main,nope"]) == 2
+    assert "unknown experiments ['nope']" in capsys.readouterr().err
+
+
+# -- end to end --------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_smoke_profile_end_to_end(tmp_path: Path) -> None:
+    """The smoke profile's main experiment: real collection, training and rollouts."""
+    root, res = tmp_path / "root", tmp_path / "res"
+    cmd = [sys.executable, "-m", "benchmarks.suite", "run", "--profile", "smoke", "--only",
+           "main", "--root", str(root), "--results", str(res), "--no-progress"]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    done = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=3000)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    assert "4 cells: 4 done" in done.stdout
+    metrics = json.loads((res / "sir_l1_seed0.json").read_text())
+    assert len(metrics["episodes"]) == len(SMOKE.tasks) * SMOKE.episodes
+    assert metrics["explanations"], "SIR's rollouts record its sub-graphs"
+    again = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "4 cells: 4 done" in again.stdout
