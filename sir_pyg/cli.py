@@ -567,21 +567,39 @@ class SirCLI(LightningCLI):
     def after_fit(self) -> None:
         if not self._stage_settings("report") or not self.trainer.is_global_zero:
             return
+        import json
+
+        from sir_pyg.constants import REC_MODEL, UNTRAINED_SUFFIX
         from sir_pyg.pipeline.report import report_rollouts
-        from sir_pyg.training.rollout_callback import RolloutEvaluation
+        from sir_pyg.training.rollout_callback import UNTRAINED_FILE, RolloutEvaluation
+
+        def own_model(path: Path) -> bool:
+            """Whether the untrained baseline's records carry their own model name (files
+            written before they did share the trained records' episode keys)."""
+            try:
+                with path.open(encoding="utf-8") as f:
+                    first = json.loads(f.readline())
+            except (OSError, ValueError):
+                return False
+            model = first.get(REC_MODEL) if isinstance(first, dict) else None
+            return isinstance(model, str) and model.endswith(UNTRAINED_SUFFIX)
 
         root = Path(self.trainer.default_root_dir)
         for cb in self.trainer.callbacks:  # type: ignore[attr-defined]
-            # The last evaluation only: every evaluation (and the untrained policy's)
-            # holds the same episode ids, which a report refuses to mix.
-            last = (
-                sorted(Path(cb.out_dir).glob("epoch_*.jsonl"))[-1:]
-                if isinstance(cb, RolloutEvaluation)
-                else []
-            )
-            if last:
-                path = report_rollouts(last, root / "report", title=f"{root.name}: {last[0].stem}")
-                print(f"report: {path}", file=sys.stderr)
+            if not isinstance(cb, RolloutEvaluation):
+                continue
+            # The last evaluation only: every evaluation holds the same episode ids, which
+            # a report refuses to mix; the untrained baseline (model "<model>_untrained")
+            # sits beside it.
+            files = sorted(Path(cb.out_dir).glob("epoch_*.jsonl"))[-1:]
+            if not files:
+                continue
+            untrained = files[0].with_name(UNTRAINED_FILE)
+            if untrained.is_file() and own_model(untrained):
+                files.append(untrained)
+            title = f"{root.name}: {' + '.join(p.stem for p in files)}"
+            path = report_rollouts(files, root / "report", title=title)
+            print(f"report: {path}", file=sys.stderr)
 
 
 def _model_class(args: Sequence[str]) -> str | None:

@@ -100,3 +100,4 @@ FAILURE_MUJOCO = "mujoco_instability"  # "mujoco_instability: <message>"
 FAILURE_WORKER_CRASH = "worker_crash"  # "worker_crash: <message>"
 FAILURE_EXCEPTION = "exception"  # "exception: <type>: <message>"
 METRIC_ROLLOUT_SUCCESS = "rollout/success"  # + "/<task>" per task
+UNTRAINED_SUFFIX = "_untrained"  # model of the untrained baseline's records: "<model>_untrained"

@@ -20,7 +20,7 @@ PACKAGE = Path(sir_pyg.__file__).resolve().parent
 
 #: Bottom to top; a part imports only parts of the layers below its own.
 LAYERS: list[set[str]] = [
-    {"constants", "debug", "safe_load", "processes", "progress"},
+    {"constants", "debug", "safe_load", "processes", "progress", "statistics"},
     {"compile_fallback", "worker_pool"},
     {"nn"},
     {"encoders", "text"},

@@ -161,7 +161,9 @@ def plot_kept_nodes_per_seed(
 
 
 def plot_success_vs_distractors(tables: SuccessTables, title: str = "") -> Figure:
-    """Overall success (mean ± std over seeds) against distractor count, one line per model.
+    """Overall success against distractor count, one line per model: the mean over seeds,
+    error bars from the 95 % Wilson interval on the pooled episodes (clipped at the mean
+    where the mean over seeds lies outside it).
 
     Args:
         tables: success tables (one per distractor count).
@@ -179,7 +181,10 @@ def plot_success_vs_distractors(tables: SuccessTables, title: str = "") -> Figur
         ax.errorbar(
             [d for d, _ in pts2],
             [cell.mean for _, cell in pts2],
-            yerr=[cell.std for _, cell in pts2],
+            yerr=[
+                [max(cell.mean - cell.low, 0.0) for _, cell in pts2],
+                [max(cell.high - cell.mean, 0.0) for _, cell in pts2],
+            ],
             marker="o",
             capsize=3,
             label=m,

@@ -382,7 +382,8 @@ def build_report(
         f"<h1>{esc(title)}</h1>",
         f"<p>{len(records)} episodes; models: {esc(', '.join(models))}; "
         f"tasks: {len({r.task for r in records})}; sources: {esc(', '.join(sources))}.</p>",
-        "<p>Success: mean ± population std over training seeds, in percent. Explanation "
+        "<p>Success, in percent: mean over training seeds of each seed's rate, [95 % Wilson "
+        "interval on the cell's pooled episodes], n = episodes. Explanation "
         "graphs (paper eq. 3): p = #sub-graphs containing a node (edge) / #scene graphs "
         "containing it; each view graph at each plan step is one scene graph.</p>",
         '<h2 id="success">Success</h2>',

@@ -1,11 +1,18 @@
 """Success tables laid out like the paper's: tasks grouped by family, one column per model.
 
-A cell is the success rate in percent, ``mean ± std`` over training seeds, where each
-seed's rate is the fraction of its episodes that succeeded and ``std`` is the population
-standard deviation over seeds (the paper's 2-seed tables match ``|a − b| / 2``; one seed
-gives ``± 0.0``). A family average is, per seed, the mean over the family's tasks, then
-``mean ± std`` over seeds; the overall average likewise over all tasks (the paper's
-"Avg (24)"). One table per distractor count (0 = without distractors).
+A cell is ``mean [low, high] n=episodes``, in percent:
+
+* ``mean`` — the mean over training seeds of each seed's success rate (the fraction of its
+  episodes that succeeded); for a family (overall) row each seed's rate is first the mean
+  over the family's (all) tasks, as the paper's "Avg (24)".
+* ``[low, high]`` — the 95 % Wilson score interval
+  (:func:`sir_pyg.statistics.pooled_wilson`) on the cell's episodes pooled over its seeds
+  (and, for a family or overall row, over the row's tasks): ``successes`` of ``episodes``.
+  Unlike a standard deviation over seeds it says how much the episodes tell, also for one
+  seed, and stays inside [0, 100] at 0 % and 100 %. It is centred on the pooled rate, which
+  equals ``mean`` when every seed (and task) has the same number of episodes.
+
+One table per distractor count (0 = without distractors).
 """
 
 from __future__ import annotations
@@ -20,10 +27,14 @@ from typing import Any, Literal
 import numpy as np
 
 from sir_pyg.explain.records import EpisodeRecord
+from sir_pyg.statistics import Interval, pooled_wilson
 
 __all__ = ["SuccessCell", "SuccessRow", "SuccessTable", "SuccessTables", "success_tables"]
 
 RowKind = Literal["task", "family", "overall"]
+
+#: Confidence level of the cells' intervals.
+INTERVAL_LEVEL = 0.95
 
 
 @dataclass(frozen=True)
@@ -32,27 +43,43 @@ class SuccessCell:
 
     Attributes:
         mean: mean success rate over training seeds, percent.
-        std: population standard deviation over training seeds, percent.
         per_seed: training seed (``str``, ``"none"`` for null) → success rate, percent.
         episodes: episodes behind the cell.
+        successes: successful episodes among them.
+        interval: Wilson interval on ``successes`` of ``episodes`` (fractions in [0, 1]).
     """
 
     mean: float
-    std: float
     per_seed: Mapping[str, float]
     episodes: int
+    successes: int
+    interval: Interval
+
+    @property
+    def low(self) -> float:
+        """Lower end of the interval, percent."""
+        return 100.0 * self.interval.low
+
+    @property
+    def high(self) -> float:
+        """Upper end of the interval, percent."""
+        return 100.0 * self.interval.high
 
     def format(self, decimals: int = 1) -> str:
-        """``"mean ± std"`` with ``decimals`` digits (default: 1)."""
-        return f"{self.mean:.{decimals}f} ± {self.std:.{decimals}f}"
+        """``"62.5 [40.9, 80.0] n=16"`` with ``decimals`` digits (default: 1)."""
+        d = decimals
+        return f"{self.mean:.{d}f} [{self.low:.{d}f}, {self.high:.{d}f}] n={self.episodes}"
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "mean": self.mean,
-            "std": self.std,
+            "low": self.low,
+            "high": self.high,
+            "episodes": self.episodes,
+            "successes": self.successes,
             "n_seeds": len(self.per_seed),
             "per_seed": dict(self.per_seed),
-            "episodes": self.episodes,
+            "method": self.interval.method,
         }
 
 
@@ -177,7 +204,9 @@ class SuccessTables:
     def to_dict(self) -> dict[str, Any]:
         return {
             "unit": "percent",
-            "std": "population standard deviation over training seeds",
+            "mean": "mean over training seeds of each seed's success rate",
+            "interval": f"[low, high]: {100 * INTERVAL_LEVEL:g} % Wilson score interval on "
+            "the cell's episodes pooled over its seeds and tasks (successes of episodes)",
             "tables": [t.to_dict() for t in self.tables],
         }
 
@@ -189,13 +218,17 @@ def _seed_key(seed: int | None) -> str:
     return "none" if seed is None else str(seed)
 
 
-def _cell(per_seed: dict[str, float], episodes: int) -> SuccessCell | None:
+def _cell(per_seed: dict[str, float], counts: dict[str, tuple[int, int]]) -> SuccessCell | None:
     if not per_seed:
         return None
     values = np.asarray(list(per_seed.values()), dtype=np.float64)
     ordered = dict(sorted(per_seed.items(), key=lambda kv: (kv[0] == "none", kv[0])))
     return SuccessCell(
-        mean=float(values.mean()), std=float(values.std()), per_seed=ordered, episodes=episodes
+        mean=float(values.mean()),
+        per_seed=ordered,
+        episodes=sum(n for _, n in counts.values()),
+        successes=sum(k for k, _ in counts.values()),
+        interval=pooled_wilson(counts, level=INTERVAL_LEVEL),
     )
 
 
@@ -209,18 +242,19 @@ def _table(
         outcomes[(r.model, _seed_key(r.train_seed), r.task)].append(r.success)
         families[r.family].add(r.task)
     rate = {k: 100.0 * float(np.mean(v)) for k, v in outcomes.items()}
-    count = {k: len(v) for k, v in outcomes.items()}
     seeds = {m: sorted({s for (mm, s, _) in rate if mm == m}) for m in models}
 
     def group_cell(model: str, tasks: Iterable[str]) -> SuccessCell | None:
         tasks = list(tasks)
-        per_seed, episodes = {}, 0
+        per_seed: dict[str, float] = {}
+        counts: dict[str, tuple[int, int]] = {}  # seed -> (successes, episodes) over tasks
         for s in seeds[model]:
-            vals = [rate[(model, s, t)] for t in tasks if (model, s, t) in rate]
-            if vals:
-                per_seed[s] = float(np.mean(vals))
-                episodes += sum(count.get((model, s, t), 0) for t in tasks)
-        return _cell(per_seed, episodes)
+            here = [t for t in tasks if (model, s, t) in outcomes]
+            if here:
+                per_seed[s] = float(np.mean([rate[(model, s, t)] for t in here]))
+                runs = [outcomes[(model, s, t)] for t in here]
+                counts[s] = (sum(sum(r) for r in runs), sum(len(r) for r in runs))
+        return _cell(per_seed, counts)
 
     rows: list[SuccessRow] = []
     all_tasks: list[str] = []

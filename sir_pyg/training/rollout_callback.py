@@ -6,7 +6,12 @@ epoch and at the end of testing, writes the records to ``<out_dir>/epoch_<NNNN>.
 ``<out_dir>/test.jsonl`` and logs ``rollout/success``, ``rollout/success/<task>`` and, with
 several distractor counts, ``rollout/success/distractors_<n>``. On the other validation
 epochs it logs the last values (``0.0`` before the first evaluation), so a
-``ModelCheckpoint(monitor="rollout/success")`` always finds its metric.
+``ModelCheckpoint(monitor="rollout/success")`` always finds its metric. After each
+evaluation rank 0 prints the success per task, per distractor count and overall in percent
+with its 95 % Wilson interval and the number of episodes (:meth:`RolloutEvaluation.summary`),
+beside the untrained baseline's when there is one; that baseline's records carry the model
+name ``<model>_untrained`` (:data:`~sir_pyg.constants.UNTRAINED_SUFFIX`), so one report
+can hold both.
 
 Under DDP (``trainer.world_size > 1``) rank ``r`` runs the seeds ``seeds[r::world_size]``
 of every task (resumable shard ``<file>.rank<r>``), the records are gathered with
@@ -24,7 +29,14 @@ from typing import Any
 import lightning.pytorch as pl
 from lightning.pytorch.utilities import rank_zero_info
 
-from sir_pyg.constants import METRIC_ROLLOUT_SUCCESS, REC_EPISODE_ID
+from sir_pyg.constants import (
+    METRIC_ROLLOUT_SUCCESS,
+    REC_DISTRACTORS,
+    REC_EPISODE_ID,
+    REC_SUCCESS,
+    REC_TASK,
+    UNTRAINED_SUFFIX,
+)
 from sir_pyg.envs.make_env import DEFAULT_CAMERAS, TabletopEnvFactory
 from sir_pyg.envs.robocasa import RoboCasaEnvFactory
 from sir_pyg.eval.runner import (
@@ -37,6 +49,7 @@ from sir_pyg.eval.runner import (
     run,
     write_jsonl,
 )
+from sir_pyg.statistics import Interval, wilson_interval
 
 
 def gather_objects(trainer: pl.Trainer, obj: Any) -> list[Any]:
@@ -81,7 +94,8 @@ class RolloutEvaluation(pl.Callback):
         on_test: also evaluate in ``on_test_epoch_end``. (default: ``True``)
         compare_untrained: at the first evaluation, also run the same episodes with the
             module's untrained initialisation (``untrained_agent_factory()``), written to
-            ``untrained.jsonl`` and logged as ``rollout/success_untrained``. (default: ``False``)
+            ``untrained.jsonl`` with the model name ``<model>_untrained`` and logged as
+            ``rollout/success_untrained``. (default: ``False``)
         env_factory: the environments (:class:`~sir_pyg.envs.protocol.EnvFactory`):
             ``sir_pyg.envs.robocasa.RoboCasaEnvFactory`` for RoboCasa kitchens; tasks,
             horizons and distractor counts are checked against it. Configs name one of the
@@ -137,6 +151,7 @@ class RolloutEvaluation(pl.Callback):
         self.on_test = bool(on_test)
         self.compare_untrained = bool(compare_untrained)
         self.untrained: dict[str, float] | None = None
+        self.untrained_results: RolloutResults | None = None
         self.last: dict[str, float] = self._placeholder()
         self.last_results: RolloutResults | None = None
 
@@ -161,6 +176,24 @@ class RolloutEvaluation(pl.Callback):
                     distractors=d
                 )
         return out
+
+    def intervals(self, results: RolloutResults, level: float = 0.95) -> dict[str, Interval]:
+        """Wilson intervals of the success of ``results`` under the logged names (``n``: the
+        episodes; NaN estimate and [0, 1] where none match)."""
+        counts = dict.fromkeys(self._metric_names(), (0, 0))
+
+        def add(name: str, ok: bool) -> None:
+            k, n = counts[name]
+            counts[name] = (k + ok, n + 1)
+
+        for r in results:
+            ok = bool(r[REC_SUCCESS])
+            add(METRIC_ROLLOUT_SUCCESS, ok)
+            if f"{METRIC_ROLLOUT_SUCCESS}/{r[REC_TASK]}" in counts:
+                add(f"{METRIC_ROLLOUT_SUCCESS}/{r[REC_TASK]}", ok)
+            if f"{METRIC_ROLLOUT_SUCCESS}/distractors_{r[REC_DISTRACTORS]}" in counts:
+                add(f"{METRIC_ROLLOUT_SUCCESS}/distractors_{r[REC_DISTRACTORS]}", ok)
+        return {name: wilson_interval(k, n, level) for name, (k, n) in counts.items()}
 
     def _log(self, pl_module: pl.LightningModule, values: Mapping[str, float]) -> None:
         for name, value in values.items():
@@ -193,7 +226,10 @@ class RolloutEvaluation(pl.Callback):
     ) -> RolloutResults:
         """Run this rank's share of the episodes, gather all ranks', write ``out`` (rank 0).
 
-        Sets :attr:`last` (the metrics) and :attr:`last_results` (every rank's records).
+        Sets :attr:`last` (the metrics) and :attr:`last_results` (every rank's records);
+        with ``compare_untrained``, at the first evaluation :attr:`untrained` and
+        :attr:`untrained_results` likewise (after a resume, rank 0 reads the latter back
+        from ``untrained.jsonl``).
 
         Raises:
             AttributeError: the module has no ``agent_factory()``.
@@ -206,25 +242,45 @@ class RolloutEvaluation(pl.Callback):
             )
         self.last_results = self._rollouts(trainer, pl_module, make(), out)
         self.last = self.metrics(self.last_results)
+        base_file = out.with_name(UNTRAINED_FILE)
         if self.compare_untrained and self.untrained is None:
             untrained = getattr(pl_module, "untrained_agent_factory", None)
             if callable(untrained):
-                base = self._rollouts(
-                    trainer, pl_module, untrained(), out.with_name(UNTRAINED_FILE)
+                self.untrained_results = self._rollouts(
+                    trainer, pl_module, untrained(), base_file, untrained=True
                 )
-                self.untrained = self.metrics(base)
+                self.untrained = self.metrics(self.untrained_results)
+        elif (
+            self.untrained is not None
+            and self.untrained_results is None
+            and trainer.global_rank == 0
+            and base_file.is_file()
+        ):
+            # resumed: the metrics came from the state dict, the records are in the file
+            try:
+                self.untrained_results = RolloutResults.load(base_file)
+            except (OSError, ValueError):
+                self.untrained_results = None  # the summary then shows the rates only
         if trainer.global_rank == 0:
             rank_zero_info(self.summary())
         return self.last_results
 
     def _rollouts(
-        self, trainer: pl.Trainer, pl_module: pl.LightningModule, factory: Any, out: Path
+        self,
+        trainer: pl.Trainer,
+        pl_module: pl.LightningModule,
+        factory: Any,
+        out: Path,
+        untrained: bool = False,
     ) -> RolloutResults:
         """This rank's share of the episodes with ``factory``'s agent, gathered over the
-        ranks in a fixed order; rank 0 writes ``out`` when there are several ranks."""
+        ranks in a fixed order; rank 0 writes ``out`` when there are several ranks.
+        ``untrained`` names the records' model ``<model>_untrained``."""
         world, rank = max(1, int(trainer.world_size)), int(trainer.global_rank)
         mine = self.seeds[rank::world]
         model = self.model or str(getattr(pl_module, "model_name", type(pl_module).__name__))
+        if untrained:
+            model += UNTRAINED_SUFFIX
         records: list[dict[str, Any]] = []
         if mine:
             shard = out if world == 1 else out.with_name(f"{out.name}.rank{rank}")
@@ -259,16 +315,29 @@ class RolloutEvaluation(pl.Callback):
         return RolloutResults(gathered, out)
 
     def summary(self) -> str:
-        """Success per task of the last evaluation (and of the untrained policy)."""
-        head = "| task | success |" + (" untrained |" if self.untrained else "")
-        lines = [head, "|---|---|" + ("---|" if self.untrained else "")]
-        for name, value in self.last.items():
+        """Success of the last evaluation (and of the untrained policy) per task, per
+        distractor count (with several) and overall (``all``): percent, the 95 % Wilson
+        interval and the number of episodes; the rate only where the records are not at
+        hand (the untrained metrics of a resumed run whose file is gone)."""
+
+        def column(
+            values: Mapping[str, float] | None, results: RolloutResults | None
+        ) -> dict[str, str]:
+            if results is not None:
+                return {k: iv.format() for k, iv in self.intervals(results).items()}
+            return {k: f"{100 * v:.1f}" for k, v in (values or {}).items()}
+
+        trained = column(self.last, self.last_results)
+        base = column(self.untrained, self.untrained_results) if self.untrained else None
+        head = "| task | success |" + (" untrained |" if base is not None else "")
+        lines = [head, "|---|---|" + ("---|" if base is not None else "")]
+        for name in self.last:
             task = name[len(METRIC_ROLLOUT_SUCCESS) + 1 :] or "all"
-            row = f"| {task} | {value:.2f} |"
-            if self.untrained:
-                row += f" {self.untrained.get(name, float('nan')):.2f} |"
+            row = f"| {task} | {trained.get(name, '–')} |"
+            if base is not None:
+                row += f" {base.get(name, '–')} |"
             lines.append(row)
-        return "rollout success rates:\n" + "\n".join(lines)
+        return "rollout success, % [95 % Wilson interval] (n = episodes):\n" + "\n".join(lines)
 
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {"last": dict(self.last)}

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from explain_factory import episode_a, episode_b, image_episode, record_dict, write_jsonl
+from matplotlib.container import ErrorbarContainer
 from matplotlib.figure import Figure
 from PIL import Image
 
@@ -30,6 +31,7 @@ from sir_pyg.explain import (
 )
 from sir_pyg.explain.cli import main
 from sir_pyg.explain.report import PNG_SIGNATURE, top_nodes_cell
+from sir_pyg.statistics import wilson_interval
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -99,7 +101,9 @@ def _check_dom(dom: str) -> _Collector:
     assert "frame missing: frames/missing.png" in text
     assert "failure: nan_action" in text
     assert "no scene graph (policy without graphs)" in text
-    assert "50.0 ± 50.0" in text and "100.0 ± 0.0" in text  # sir over 2 seeds, image over 1
+    # sir: 1 of 2 episodes over 2 seeds; image: 1 of 1 (one seed, an interval all the same)
+    assert "50.0 [9.5, 90.5] n=2" in text and "100.0 [20.7, 100.0] n=1" in text
+    assert "±" not in text.split("Explanations")[0]  # no std over seeds in the success part
     return col
 
 
@@ -134,8 +138,18 @@ def test_kept_bars_and_success_plot() -> None:
     recs = [episode_a(distractors=0), episode_a(distractors=3, episode_id="A3", success=False)]
     fig = plot_success_vs_distractors(success_tables(recs))
     (container,) = fig.axes[0].containers  # one errorbar per model
+    assert isinstance(container, ErrorbarContainer)
     line = container.lines[0]
-    assert list(line.get_xdata()) == [0, 3] and list(line.get_ydata()) == [100.0, 0.0]
+    assert np.asarray(line.get_xdata()).tolist() == [0, 3]
+    assert np.asarray(line.get_ydata()).tolist() == [100.0, 0.0]
+    # error bars: the Wilson interval of 1 of 1 and 0 of 1 episodes, in percent
+    (bars,) = container.lines[2]
+    ends = [[tuple(map(float, p)) for p in seg] for seg in bars.get_segments()]
+    one, none = wilson_interval(1, 1), wilson_interval(0, 1)
+    assert ends == [
+        [(0.0, pytest.approx(100 * one.low)), (0.0, 100.0)],
+        [(3.0, 0.0), (3.0, pytest.approx(100 * none.high))],
+    ]
 
 
 def test_report_figures_save_and_tensorboard(tmp_path: Path) -> None:
@@ -179,7 +193,7 @@ def test_build_report_outputs(tmp_path: Path) -> None:
         path = build_report([jsonl], out)
     assert path == out / "report.html"
     _check_dom(path.read_text(encoding="utf-8"))
-    assert "| lift | lift_red_cube | – | 50.0 ± 50.0 |" in (out / "tables.md").read_text()
+    assert "| lift | lift_red_cube | – | 50.0 [9.5, 90.5] n=2 |" in (out / "tables.md").read_text()
     tables = json.loads((out / "tables.json").read_text())
     assert [t["distractors"] for t in tables["tables"]] == [0, 1, 3]
     explain = json.loads((out / "explain.json").read_text())

@@ -1,7 +1,9 @@
-"""RolloutEvaluation: when it runs, what it logs and writes, and how it splits across ranks."""
+"""RolloutEvaluation: when it runs, what it logs, writes and prints (success with Wilson
+intervals, beside the untrained baseline's), and how it splits across ranks."""
 
 from __future__ import annotations
 
+import functools
 import json
 import sys
 from pathlib import Path
@@ -16,8 +18,9 @@ import lightning.pytorch as pl
 import torch
 from torch.utils.data import DataLoader, TensorDataset
 
-from sir_pyg.constants import METRIC_ROLLOUT_SUCCESS, REC_EPISODE_ID
+from sir_pyg.constants import METRIC_ROLLOUT_SUCCESS, REC_EPISODE_ID, REC_MODEL, UNTRAINED_SUFFIX
 from sir_pyg.eval.runner import read_jsonl
+from sir_pyg.statistics import wilson_interval
 from sir_pyg.training import rollout_callback
 from sir_pyg.training.rollout_callback import RolloutEvaluation
 
@@ -206,3 +209,126 @@ def test_env_factory_is_used_for_tasks_and_episodes(tmp_path: Path) -> None:
     assert {r["task"] for r in got} == set(tasks)
     with pytest.raises(ValueError, match=r"lift_red_cube"):
         RolloutEvaluation([TASK], env_factory=factory)  # not one of the fake's tasks
+
+
+class _FakeSuite:
+    """The protocol's fake environments (no simulator) and a module whose trained agent
+    pushes (succeeds on some seeds) and whose untrained one does nothing (never does)."""
+
+    @staticmethod
+    def module(untrained: bool = True) -> TinyModule:
+        from episode_fakes import ConstAgent
+
+        class Module(TinyModule):
+            def agent_factory(self) -> type[ConstAgent]:
+                return ConstAgent
+
+            def untrained_agent_factory(self) -> Any:
+                if not untrained:
+                    raise AssertionError("the untrained baseline ran again")
+                return functools.partial(ConstAgent, 0.0)
+
+        return Module()
+
+    @staticmethod
+    def callback(out: Path) -> RolloutEvaluation:
+        from episode_fakes import FakeEnvFactory
+
+        factory = FakeEnvFactory()
+        return RolloutEvaluation(
+            sorted(factory.tasks)[:2],
+            episodes=4,
+            distractors=[0, 1],
+            out_dir=out,
+            progress=False,
+            model="m",
+            env_factory=factory,
+            compare_untrained=True,
+            # the trained agent's push reaches seed s's goal at step 8 + s: 2 of the 4 seeds
+            # succeed on push_block, 3 on push_far
+            horizons={"push_block": 9, "push_far": 10},
+        )
+
+
+def test_untrained_records_carry_their_own_model_and_the_summary_has_intervals(
+    tmp_path: Path,
+) -> None:
+    cb = _FakeSuite.callback(tmp_path)
+    trainer = SimpleNamespace(world_size=1, global_rank=0)
+    got = cb.evaluate(trainer, _FakeSuite.module(), tmp_path / "epoch_0000.jsonl")  # type: ignore[arg-type]
+    base, _ = read_jsonl(tmp_path / rollout_callback.UNTRAINED_FILE)
+    assert {r[REC_MODEL] for r in got} == {"m"}
+    assert {r[REC_MODEL] for r in base} == {f"m{UNTRAINED_SUFFIX}"} == {"m_untrained"}
+    assert [r[REC_EPISODE_ID] for r in base] == [
+        r[REC_EPISODE_ID].replace("m|", "m_untrained|", 1) for r in got
+    ]
+    assert cb.untrained_results is not None and cb.untrained_results.records == base
+    # every row: Wilson on the row's successes of its episodes
+    k = sum(bool(r["success"]) for r in got)
+    assert (k, len(got)) == (4 + 6, 16)  # 2 tasks x 2 distractor counts x 4 seeds
+    trained, untrained = cb.intervals(got), cb.intervals(cb.untrained_results)
+    assert trained[METRIC_ROLLOUT_SUCCESS] == wilson_interval(k, 16)
+    assert untrained[METRIC_ROLLOUT_SUCCESS] == wilson_interval(0, 16)
+    for task in cb.tasks:
+        k_task = sum(bool(r["success"]) for r in got if r["task"] == task)
+        assert trained[f"{METRIC_ROLLOUT_SUCCESS}/{task}"] == wilson_interval(k_task, 8)
+    for d in (0, 1):
+        k_d = sum(bool(r["success"]) for r in got if r["distractors"] == d)
+        assert trained[f"{METRIC_ROLLOUT_SUCCESS}/distractors_{d}"] == wilson_interval(k_d, 8)
+    text = cb.summary()
+    assert text.splitlines()[:3] == [
+        "rollout success, % [95 % Wilson interval] (n = episodes):",
+        "| task | success | untrained |",
+        "|---|---|---|",
+    ]
+    assert f"| all | {wilson_interval(k, 16).format()} | 0.0 [0.0, 19.4] (n=16) |" in text
+    for task in cb.tasks:
+        row = f"| {task} | {trained[f'{METRIC_ROLLOUT_SUCCESS}/{task}'].format()} |"
+        assert f"{row} 0.0 [0.0, 32.4] (n=8) |" in text
+    assert "| distractors_1 |" in text and "±" not in text
+
+    # resumed: the untrained metrics come from the state dict and its records from the
+    # file; the baseline does not run again
+    again = _FakeSuite.callback(tmp_path)
+    again.load_state_dict(cb.state_dict())
+    assert again.untrained == cb.untrained and again.untrained_results is None
+    again.evaluate(trainer, _FakeSuite.module(untrained=False), tmp_path / "epoch_0001.jsonl")  # type: ignore[arg-type]
+    assert again.untrained_results is not None and len(again.untrained_results) == 16
+    assert "| all |" in again.summary() and "0.0 [0.0, 19.4] (n=16) |" in again.summary()
+    (tmp_path / rollout_callback.UNTRAINED_FILE).unlink()
+    gone = _FakeSuite.callback(tmp_path)
+    gone.load_state_dict(cb.state_dict())
+    gone.last_results = cb.last_results
+    assert f"| all | {wilson_interval(k, 16).format()} | 0.0 |" in gone.summary()
+
+
+def test_after_fit_reports_trained_and_untrained_side_by_side(tmp_path: Path) -> None:
+    from sir_pyg.cli import SirCLI
+
+    out = tmp_path / "rollouts"
+    cb = _FakeSuite.callback(out)
+    trainer = SimpleNamespace(world_size=1, global_rank=0)
+    cb.evaluate(trainer, _FakeSuite.module(), out / "epoch_0000.jsonl")  # type: ignore[arg-type]
+    cb.evaluate(trainer, _FakeSuite.module(untrained=False), out / "epoch_0001.jsonl")  # type: ignore[arg-type]
+    cli = SimpleNamespace(
+        _stage_settings=lambda key: key == "report",
+        trainer=SimpleNamespace(
+            is_global_zero=True, default_root_dir=str(tmp_path), callbacks=[cb]
+        ),
+    )
+    SirCLI.after_fit(cli)  # type: ignore[arg-type]
+    tables = json.loads((tmp_path / "report" / "tables.json").read_text())
+    assert [t["models"] for t in tables["tables"]] == [["m", "m_untrained"]] * 2
+    overall = tables["tables"][0]["rows"][-1]["cells"]
+    assert overall["m_untrained"]["successes"] == 0 and overall["m_untrained"]["episodes"] == 8
+    assert overall["m"]["episodes"] == 8
+    html = (tmp_path / "report" / "report.html").read_text()
+    assert f"{tmp_path.name}: epoch_0001 + untrained" in html
+    # an untrained file of the trained model's name (written before the baseline had its
+    # own) would collide with the trained records: the report leaves it out
+    lines = (out / rollout_callback.UNTRAINED_FILE).read_text().splitlines()
+    old = [json.dumps({**json.loads(x), REC_MODEL: "m"}) for x in lines]
+    (out / rollout_callback.UNTRAINED_FILE).write_text("\n".join(old) + "\n")
+    SirCLI.after_fit(cli)  # type: ignore[arg-type]
+    tables = json.loads((tmp_path / "report" / "tables.json").read_text())
+    assert [t["models"] for t in tables["tables"]] == [["m"]] * 2
