@@ -285,6 +285,9 @@ def render_markdown(profile: Profile, experiments: Sequence[str], results: Suite
         exp = EXPERIMENTS[name]
         rows = profile.experiment_rows(name)
         out += [f"## {exp.title}", "", _header(results, rows), ""]
+        if not any(results.seeds(r) for r in rows):
+            out += ["Rows: " + ", ".join(ROWS[r].label for r in rows) + ".", ""]
+            continue
         if name == "distractors":
             out += [distractor_table(results, rows), ""]
             continue
@@ -393,6 +396,7 @@ def write_report(
                 if EXPERIMENTS[name].distractors
             },
         }
+    Path(results_dir).mkdir(parents=True, exist_ok=True)
     (Path(results_dir) / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return doc
 
