@@ -13,7 +13,9 @@ Conventions:
   length); ``0``, negative or non-finite values mark invalid pixels only when
   :func:`validate_observation` is told to allow them (``allow_invalid_depth``);
 - ``segmentation`` holds instance ids; ``0`` is background (no node), every other id that
-  appears must be in ``id_to_name``;
+  appears must be in ``id_to_name``; ``None`` where the camera has none (a real RGB-D
+  camera), accepted only when :func:`validate_observation` is told so
+  (``require_segmentation=False``, as the segmenter's transform does);
 - ``intrinsics`` is the 3×3 pinhole matrix ``K`` of the image as stored (after flipping);
 - ``extrinsics`` is the 4×4 camera-to-world transform in the OpenCV camera frame
   (x right, y down, z forward): a pixel ``(u, v)`` with depth ``d`` is at
@@ -46,14 +48,15 @@ class CameraFrame:
     Attributes:
         rgb: ``[H, W, 3]`` uint8, top row first.
         depth: ``[H, W]`` float32 metric z-depth in metres.
-        segmentation: ``[H, W]`` integer instance ids (0 = background).
+        segmentation: ``[H, W]`` integer instance ids (0 = background), or ``None`` where
+            the camera has no instance segmentation (see :func:`validate_observation`).
         intrinsics: ``[3, 3]`` float pinhole matrix ``K``.
         extrinsics: ``[4, 4]`` float camera-to-world transform (OpenCV camera frame).
     """
 
     rgb: np.ndarray
     depth: np.ndarray
-    segmentation: np.ndarray
+    segmentation: np.ndarray | None
     intrinsics: np.ndarray
     extrinsics: np.ndarray
 
@@ -97,6 +100,7 @@ def validate_observation(
     obs: Observation,
     where: str = "",
     allow_invalid_depth: bool = False,
+    require_segmentation: bool = True,
 ) -> Observation:
     """Check ``obs`` against the contract and return it unchanged.
 
@@ -105,6 +109,9 @@ def validate_observation(
         where: prefix for error messages (e.g. ``"demos.hdf5 demo_3 step 12"``).
         allow_invalid_depth: accept ``0``/negative/non-finite depth (treated as missing by
             the point-cloud transform) instead of raising. (default: ``False``)
+        require_segmentation: refuse a camera whose ``segmentation`` is ``None``; with
+            ``False`` such a camera is valid (a present segmentation is still checked).
+            (default: ``True``)
 
     Raises:
         ObservationError: naming the camera and field that break the contract.
@@ -130,7 +137,13 @@ def validate_observation(
         _fail(where, f"instruction {obs.instruction!r} has no relevant instance")
     known = np.array(sorted(int(k) for k in obs.id_to_name), dtype=np.int64)
     for cam, frame in obs.cameras.items():
-        _validate_frame(f"{where} camera {cam!r}".strip(), frame, known, allow_invalid_depth)
+        _validate_frame(
+            f"{where} camera {cam!r}".strip(),
+            frame,
+            known,
+            allow_invalid_depth,
+            require_segmentation,
+        )
     if obs.proprio is not None:
         p = np.asarray(obs.proprio)
         if p.ndim != 1 or not np.issubdtype(p.dtype, np.floating) or not np.isfinite(p).all():
@@ -138,7 +151,13 @@ def validate_observation(
     return obs
 
 
-def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid: bool) -> None:
+def _validate_frame(
+    where: str,
+    f: CameraFrame,
+    known: np.ndarray,
+    allow_invalid: bool,
+    require_segmentation: bool = True,
+) -> None:
     rgb, depth, seg = f.rgb, f.depth, f.segmentation
     if not isinstance(rgb, np.ndarray) or rgb.ndim != 3 or rgb.shape[2] != 3:
         _fail(where, f"`rgb` must be [H, W, 3], got {getattr(rgb, 'shape', type(rgb))}")
@@ -159,6 +178,16 @@ def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid
                 f"`depth` has {int(bad.sum())} invalid pixel(s) (<= 0, > {c.MAX_DEPTH_M:g} m "
                 f"or non-finite), first at (row {v}, col {u}) = {depth[v, u]}",
             )
+    if seg is None:
+        if require_segmentation:
+            _fail(
+                where,
+                "`segmentation` is missing (None) and required here; where the instances "
+                "come from a segmenter (PredictedInstances) validate with "
+                "require_segmentation=False",
+            )
+        _validate_camera_cached(where, f)
+        return
     if not isinstance(seg, np.ndarray) or seg.shape != hw:
         _fail(
             where,
@@ -179,6 +208,10 @@ def _validate_frame(where: str, f: CameraFrame, known: np.ndarray, allow_invalid
         if unknown.any():
             bad = np.unique(seg[unknown])[:10].tolist()
             _fail(where, f"`segmentation` ids {bad} are missing from `id_to_name`")
+    _validate_camera_cached(where, f)
+
+
+def _validate_camera_cached(where: str, f: CameraFrame) -> None:
     k, t = np.asarray(f.intrinsics), np.asarray(f.extrinsics)
     key = (k.dtype.str, k.shape, k.tobytes(), t.dtype.str, t.shape, t.tobytes())
     if key not in _GOOD_CAMERAS:  # fixed cameras: the same two matrices every frame
