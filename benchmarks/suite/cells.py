@@ -182,7 +182,7 @@ class Cell:
     """
 
     def __init__(self, root: Path, spec: CellSpec) -> None:
-        self.root = Path(root)
+        self.root = Path(root).resolve()
         self.spec = spec
         self.dir = self.root / "cells" / spec.row / f"seed{spec.seed}"
 

@@ -11,6 +11,7 @@ needs them and shared by the rest.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -20,7 +21,7 @@ import subprocess
 import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -185,6 +186,17 @@ def _fit(cell: Cell, deadline: float) -> None:
     cell.path(FIT_DONE).write_text(f"{time.time()}\n")
 
 
+@contextlib.contextmanager
+def _working_directory(path: Path) -> Iterator[None]:
+    """``os.chdir`` for a block (``contextlib.chdir`` needs Python 3.11)."""
+    before = os.getcwd()
+    os.chdir(path)
+    try:
+        yield
+    finally:
+        os.chdir(before)
+
+
 def _evaluate(cell: Cell) -> None:
     from sir_pyg.pipeline.evaluate import evaluate_checkpoint
 
@@ -192,19 +204,21 @@ def _evaluate(cell: Cell) -> None:
     ckpt = cell.dir / "checkpoints" / "last.ckpt"
     if not ckpt.is_file():
         raise FileNotFoundError(f"{ckpt}: the training wrote no last.ckpt")
-    for count, seeds in sorted(spec.distractor_seeds.items()):
-        evaluate_checkpoint(
-            ckpt,
-            cell.path(ROLLOUTS),
-            tasks=list(spec.tasks),
-            episodes=len(seeds),
-            seeds=list(seeds),
-            distractors=count,
-            workers=spec.eval_workers,
-            model=spec.row,
-            train_seed=spec.seed,
-            progress=False,
-        )
+    # The checkpoint names its encoders relative to the run directory, as fit saw them.
+    with _working_directory(cell.root):
+        for count, seeds in sorted(spec.distractor_seeds.items()):
+            evaluate_checkpoint(
+                ckpt,
+                cell.path(ROLLOUTS),
+                tasks=list(spec.tasks),
+                episodes=len(seeds),
+                seeds=list(seeds),
+                distractors=count,
+                workers=spec.eval_workers,
+                model=spec.row,
+                train_seed=spec.seed,
+                progress=False,
+            )
 
 
 def cell_metrics(cell: Cell, wall: dict[str, float]) -> dict[str, Any]:
