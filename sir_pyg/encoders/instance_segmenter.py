@@ -309,16 +309,20 @@ class InstanceSegmenter(nn.Module):
         x = self.inputs(rgb, depth)
         device = next(self.parameters()).device
         was_training = self.training
-        self.eval()
+        if was_training:  # a walk over every submodule: only when the mode changes
+            self.eval()
         try:
             probs = [
                 self(part.to(device)).softmax(1).float().cpu()
                 for part in x.split(max(int(batch_size), 1))
             ]
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
         probability = torch.cat(probs) if probs else x.new_zeros(0, self.num_classes, 1, 1)
-        return Segmentation(label=probability.argmax(1), probability=probability)
+        # max(1).indices: the first maximal class, as argmax(1), at a fraction of its cost
+        # on [B, C, H, W] (a reduction over the strided class dimension).
+        return Segmentation(label=probability.max(1).indices, probability=probability)
 
     def predict(
         self,

@@ -226,7 +226,7 @@ class SegmenterTraining:
 
     Args:
         every: use every ``every``-th demo step. (default: ``5``)
-        epochs: passes over the training views. (default: ``20``)
+        epochs: passes over the training views. (default: ``15``)
         batch_size: views per step. (default: ``16``)
         lr: AdamW peak learning rate. (default: ``3e-3``)
         weight_decay: AdamW weight decay. (default: ``1e-4``)
@@ -246,7 +246,7 @@ class SegmenterTraining:
     """
 
     every: int = 5
-    epochs: int = 20
+    epochs: int = 15
     batch_size: int = 16
     lr: float = 3e-3
     weight_decay: float = 1e-4

@@ -22,6 +22,16 @@ from sir_pyg.encoders.instance_segmenter import (
 LABELS = ("robot", "gripper", "table", "red_cube")
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread: on a machine shared with other jobs, OpenMP's spinning threads
+    make these small networks many times slower with two."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def images(b: int = 2, h: int = 32, w: int = 48) -> tuple[torch.Tensor, torch.Tensor]:
     gen = torch.Generator().manual_seed(0)
     rgb = torch.randint(0, 256, (b, h, w, 3), dtype=torch.uint8, generator=gen)

@@ -29,6 +29,16 @@ NAMES = ("table", "robot", "gripper", "cube_0", "cube_1", "cube_2")
 TINY = SegmenterTraining(every=7, epochs=2, batch_size=4, val_fraction=0.0)
 
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """One torch thread: on a machine shared with other jobs, OpenMP's spinning threads
+    make these small networks many times slower with two."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def test_frames_hold_every_view_and_its_label_target(tiny_demo_file: Path):
     data = SegmentationFrames(tiny_demo_file, every=5, progress=False)
     per_demo = len(range(0, TINY_STEPS, 5))
@@ -114,6 +124,12 @@ def test_training_runs_end_to_end_and_records_its_settings(trained: Path, tiny_d
     assert set(views) == {"agentview_left", "agentview_right"}
     for view in views.values():
         assert set(view["names"]) <= set(NAMES)
+    # from the checkpoint path: an inference copy (BatchNorms folded), the label set checked
+    by_path = PredictedInstances(str(trained), labels=NAMES, min_confidence=0.0, min_pixels=1)
+    assert str(trained) in repr(by_path)
+    assert set(by_path(obs)) == set(views)
+    with pytest.raises(ValueError, match="expected vocabulary"):
+        PredictedInstances(trained, labels=NAMES[:-1])
 
 
 def test_pixel_iou_by_hand(trained: Path, tiny_demo_file: Path, monkeypatch: pytest.MonkeyPatch):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import itertools
 import os
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -15,12 +14,13 @@ from torch_geometric.transforms import BaseTransform
 
 from sir_pyg import constants as c
 from sir_pyg.data.observation import Observation, ObservationError, validate_observation
-from sir_pyg.data.transforms.extract_instances import Views, binary_opening
+from sir_pyg.data.transforms.extract_instances import ExtractInstances, Views
 from sir_pyg.data.transforms.view_nodes import ViewNodes
+from sir_pyg.encoders.inference import for_inference
 from sir_pyg.encoders.instance_segmenter import (
     COMPONENT_RULES,
+    InstanceSegmenter,
     Segmenter,
-    label_masks,
     load_segmenter,
     mask_boxes,
     select_instances,
@@ -142,9 +142,12 @@ class PredictedInstances(BaseTransform):
             raise ValueError(f"`match_iou` must be in (0, 1], got {match_iou}")
         if batch_size < 1:
             raise ValueError(f"`batch_size` must be >= 1, got {batch_size}")
-        self.source = str(segmenter) if isinstance(segmenter, (str, Path)) else None
+        self.source = os.fspath(segmenter) if isinstance(segmenter, (str, os.PathLike)) else None
         if isinstance(segmenter, (str, os.PathLike)):
-            segmenter = load_segmenter(segmenter, labels)
+            # BatchNorms folded into the convolutions, channels-last (as the crop encoders).
+            loaded = for_inference(load_segmenter(segmenter, labels))
+            assert isinstance(loaded, InstanceSegmenter)
+            segmenter = loaded
         elif labels is not None and set(labels) != set(segmenter.labels):
             have, want = set(segmenter.labels), set(labels)
             raise ValueError(
@@ -161,6 +164,9 @@ class PredictedInstances(BaseTransform):
         self.match_iou = float(match_iou)
         self.allow_invalid_depth = allow_invalid_depth
         self.batch_size = batch_size
+        # The ground-truth path's cleaning of label images (an exact per-label opening,
+        # batched over views in OpenCV), here of the predicted label images.
+        self._clean = ExtractInstances(min_pixels=1, opening=opening)
 
     @property
     def labels(self) -> tuple[str, ...]:
@@ -239,7 +245,8 @@ class PredictedInstances(BaseTransform):
         by_shape: dict[tuple[int, ...], list[int]] = {}
         for i, image in enumerate(rgb):
             by_shape.setdefault(image.shape, []).append(i)
-        num_classes = len(self.labels) + 1
+        num_labels = len(self.labels)
+        dtype = np.uint8 if num_labels < 2**8 else np.int64
         for members in by_shape.values():
             for start in range(0, len(members), self.batch_size):
                 part = members[start : start + self.batch_size]
@@ -247,12 +254,12 @@ class PredictedInstances(BaseTransform):
                     torch.from_numpy(np.stack([rgb[i] for i in part])),
                     torch.from_numpy(np.stack([depth[i] for i in part]).astype(np.float32)),
                 )
-                for i, label, probability in zip(part, seg.label, seg.probability):
-                    ids, masks = label_masks(label, num_classes)
-                    masks = binary_opening(masks, self.opening)
+                label_images = [label.numpy().astype(dtype) for label in seg.label]
+                cleaned = self._clean._instances_many(label_images, [num_labels] * len(part))
+                for i, (mask_np, ids_np, _), probability in zip(part, cleaned, seg.probability):
                     ids, masks, conf = select_instances(
-                        ids,
-                        masks,
+                        torch.from_numpy(ids_np),
+                        torch.from_numpy(mask_np),
                         probability,
                         self.min_pixels,
                         self.components,
