@@ -81,7 +81,7 @@ class SegmentationFrames(Dataset):
     Attributes:
         rgb: ``[M, H, W, 3]`` uint8.
         depth: ``[M, H, W]`` float16 metres.
-        target: ``[M, H, W]`` long classes.
+        target: ``[M, H, W]`` classes, uint8 (int16 beyond 255 labels).
         labels: the label names (class ``l`` is ``labels[l - 1]``).
         demos: the file's demo keys; :attr:`demo_index` ``[M]`` indexes it, :attr:`steps`
             ``[M]`` and :attr:`camera_names` / :attr:`camera_index` ``[M]`` say the rest.
@@ -142,7 +142,7 @@ class SegmentationFrames(Dataset):
                                 )
                             names.append(name)
                             index[name] = len(names)
-                    lut = np.zeros(max(table, default=0) + 1, dtype=np.int64)
+                    lut = np.zeros(max(table, default=0) + 1, dtype=np.int16)
                     for key, name in table.items():
                         lut[key] = index[name]
                     frames = reader.iter_observations(demo, every, self.cameras, validate=False)
@@ -174,7 +174,9 @@ class SegmentationFrames(Dataset):
         self.labels: tuple[str, ...] = tuple(names)
         self.rgb = torch.from_numpy(np.stack(rgb))
         self.depth = torch.from_numpy(np.stack(depth))
-        self.target = torch.from_numpy(np.stack(target))
+        # Classes in the smallest integer type: an int64 target would be 8× the images.
+        small = np.uint8 if len(names) < 2**8 else np.int16
+        self.target = torch.from_numpy(np.stack(target).astype(small))
         self.demo_index = torch.tensor(demo_index, dtype=torch.long)
         self.steps = torch.tensor(steps, dtype=torch.long)
         self.camera_names = list(dict.fromkeys(cams))
@@ -203,7 +205,7 @@ class SegmentationFrames(Dataset):
         return int(self.rgb.size(0))
 
     def __getitem__(self, index: int) -> tuple[Tensor, Tensor, Tensor]:
-        return self.rgb[index], self.depth[index], self.target[index]
+        return self.rgb[index], self.depth[index], self.target[index].long()
 
     def __repr__(self) -> str:
         h, w = self.image_size
@@ -342,7 +344,7 @@ def pixel_iou(
     union = torch.zeros(segmenter.num_classes, dtype=torch.long)
     for part in indices.split(batch_size):
         seg = segmenter.segment(data.rgb[part], data.depth[part].float())
-        pred, gt = seg.label.reshape(-1), data.target[part].reshape(-1)
+        pred, gt = seg.label.reshape(-1), data.target[part].reshape(-1).long()
         n = segmenter.num_classes
         both = torch.bincount(gt * n + pred, minlength=n * n).view(n, n)
         tp = both.diagonal()
@@ -514,7 +516,7 @@ def train_segmenter(
                     group["lr"] = _learning_rate(settings, step, total)
                 part = order[b * batch : (b + 1) * batch]
                 x = model.inputs(data.rgb[part], data.depth[part].float())
-                y = data.target[part]
+                y = data.target[part].long()
                 if settings.flip and bool(flips[b]):
                     x, y = x.flip(-1), y.flip(-1)
                 loss = F.cross_entropy(model(x), y, weight=weight)

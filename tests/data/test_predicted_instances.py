@@ -21,7 +21,9 @@ from sir_pyg.data.observation import Observation, ObservationError
 from sir_pyg.data.synthetic import synthetic_observation
 from sir_pyg.data.transforms import (
     AddBoxFeatures,
+    AddCropFeatures,
     AddLabelFeatures,
+    AddPointFeatures,
     BuildFusionGraph,
     BuildSplitViewGraphs,
     ExtractInstances,
@@ -36,6 +38,7 @@ from sir_pyg.data.transforms.predicted_instances import (
     PredictedInstances,
     match_instances,
 )
+from sir_pyg.encoders import PointNetEncoder, ResNet8
 from sir_pyg.encoders.instance_segmenter import InstanceSegmenter, Segmentation
 
 #: The names of synthetic_observation(num_objects=4), in instance-id order.
@@ -254,6 +257,11 @@ def test_a_frame_with_nothing_detected_gives_empty_views_and_clear_builder_error
         assert view.box.shape == (0, 4) and view[CONFIDENCE].shape == (0,)
         assert view[MATCHED_INSTANCE].shape == (0,)
     featured = AddBoxFeatures()(AddLabelFeatures(LabelVocabulary(NAMES))(views))
+    featured = AddCropFeatures(ResNet8(embedding_dim=8).eval())(featured)
+    featured = AddPointFeatures(PointNetEncoder(embedding_dim=4).eval(), 16)(featured)
+    for view in featured.values():  # every modality passes an empty view through
+        assert view.x_label.shape == (0, len(NAMES)) and view.x_box.shape[0] == 0
+        assert view.x_crop.shape == (0, 8) and view.x_points.shape == (0, 4)
     with pytest.raises(ValueError, match="camera 'left' sees no object"):
         BuildSplitViewGraphs(["label", "box"])(featured)
     with pytest.raises(ValueError, match="no object is visible in any of the cameras"):

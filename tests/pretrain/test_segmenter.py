@@ -54,7 +54,7 @@ def test_frames_hold_every_view_and_its_label_target(tiny_demo_file: Path):
     want = np.vectorize(lambda k: 0 if k == 0 else NAMES.index(obs.id_to_name[k]) + 1)(
         frame.segmentation
     )
-    assert torch.equal(data.target[i], torch.from_numpy(want))
+    assert torch.equal(data.target[i].long(), torch.from_numpy(want))
     assert data.depth.dtype == torch.float16
     rgb, depth, target = data[i]
     assert rgb.shape == (48, 48, 3) and depth.shape == target.shape == (48, 48)

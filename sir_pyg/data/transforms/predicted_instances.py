@@ -71,14 +71,16 @@ class PredictedInstances(BaseTransform):
     graph layouts and every policy work unchanged), and an observation whose cameras have
     no ``segmentation`` (``None``) is valid input.
 
-    Per camera, the segmenter's most probable class gives one mask per label
-    (:func:`~sir_pyg.encoders.instance_segmenter.label_masks`; each label is one instance
-    of the scene). The masks are cleaned like :class:`ExtractInstances`' — a
-    morphological opening of side :obj:`opening` — then, in this order
-    (:func:`~sir_pyg.encoders.instance_segmenter.select_instances`): cut to the largest
-    connected component with ``components="largest"``; dropped under :obj:`min_pixels`
-    pixels; the confidence of a node is the mean softmax probability of its label over its
-    mask, and nodes under :obj:`min_confidence` are dropped. Nodes are ordered by label.
+    Per camera, the segmenter's most probable class per pixel is a label image (each
+    label is one instance of the scene), cleaned exactly as :class:`ExtractInstances`
+    cleans the simulator's: a per-label morphological opening of side :obj:`opening`.
+    Then, in this order (:func:`~sir_pyg.encoders.instance_segmenter.select_instances`):
+    a label's mask is cut to its largest connected component with
+    ``components="largest"``; masks under :obj:`min_pixels` pixels are dropped; the
+    confidence of a node is the mean softmax probability of its label over its mask, and
+    nodes under :obj:`min_confidence` are dropped. Nodes are ordered by label. Given the
+    ground truth as its prediction, the transform returns :class:`ExtractInstances`'
+    nodes (tested).
 
     Fields as :class:`ExtractInstances`: ``mask``, ``box``, ``names`` (the label names),
     ``relevant`` (the name is one of the observation's ``relevant`` names, as the policy
