@@ -457,15 +457,16 @@ def train_segmenter(
     train_idx = data.indices_of_demos(train_demos)
     val_idx = data.indices_of_demos(val_demos) if val_demos else train_idx
 
-    torch.manual_seed(settings.seed)
-    model = InstanceSegmenter(
-        data.labels,
-        arch=settings.arch,
-        use_depth=settings.use_depth,
-        max_depth=settings.max_depth,
-        stem_stride=settings.stem_stride,
-        image_size=data.image_size,
-    )
+    with torch.random.fork_rng(devices=[]):  # seeded initialisation, the caller's RNG kept
+        torch.manual_seed(settings.seed)
+        model = InstanceSegmenter(
+            data.labels,
+            arch=settings.arch,
+            use_depth=settings.use_depth,
+            max_depth=settings.max_depth,
+            stem_stride=settings.stem_stride,
+            image_size=data.image_size,
+        )
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=settings.lr, weight_decay=settings.weight_decay
     )
