@@ -497,6 +497,7 @@ class SirCLI(LightningCLI):
     def add_arguments_to_parser(self, parser: Any) -> None:
         from sir_pyg.pipeline.collect import DemoCollection
         from sir_pyg.pipeline.pretrain import EncoderPretraining
+        from sir_pyg.pretrain.segmenter import SegmenterTraining
 
         parser.add_argument(
             "--collect",
@@ -511,6 +512,13 @@ class SirCLI(LightningCLI):
             default=None,
             help="pre-train the missing encoders that data.scene_graph names before "
             "fitting (sir_pyg.pipeline.pretrain)",
+        )
+        parser.add_argument(
+            "--segmenter",
+            type=SegmenterTraining | None,
+            default=None,
+            help="train the instance segmenter that data.scene_graph.segmenter names when "
+            "it is missing (sir_pyg.pipeline.pretrain, sir_pyg.pretrain.segmenter)",
         )
         parser.add_argument(
             "--report",
@@ -550,7 +558,9 @@ class SirCLI(LightningCLI):
             collect_demos(data.data_path, collect, data.scene_graph.cameras, data.progress)
         if upto == "collect":
             return
-        pretrain_encoders(data.data_path, data.scene_graph, pretrain)
+        pretrain_encoders(
+            data.data_path, data.scene_graph, pretrain, self._stage_settings("segmenter")
+        )
         if upto == "pretrain":
             return
         build_cache(data)

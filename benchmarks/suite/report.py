@@ -33,6 +33,8 @@ COMPARISONS: dict[str, tuple[tuple[str, str], ...]] = {
     "features": (("sir_l1", "label_box"), ("sir_l1", "fusion"), ("sir_l1", "points"),
                  ("sir_l1", "pointcloud")),
     "bc_transformer": (("bc_sir", "bc_topk"), ("bc_sir", "bc_image")),
+    "predicted": (("sir_predicted", "sir_l1"), ("fc_graph_predicted", "fc_graph"),
+                  ("sir_predicted", "fc_graph_predicted")),
     "fidelity": (("sir_proprio", "sir_l1"), ("sir_shared", "sir_l1"), ("sir_bce", "sir_l1")),
 }  # fmt: skip
 
@@ -352,15 +354,21 @@ def write_report(
     doc: Path | None = None,
     figures: Path | None = None,
 ) -> Path:
-    """Write ``docs/results.md`` (or ``doc``), its figures and ``summary.json`` (the tables'
-    numbers) beside the per-cell JSON.
+    """Write ``docs/results.md`` and ``docs/figures/`` (for the published results folder,
+    ``benchmarks/results/suite/<profile>``; beside any other folder's JSON), or ``doc`` and
+    ``figures``, and ``summary.json`` (the tables' numbers) beside the per-cell JSON.
 
     Returns:
         The markdown file.
     """
     results = load_results(results_dir, profile.name)
-    doc = doc or REPO / "docs" / "results.md"
-    figures = figures or REPO / "docs" / "figures"
+    default = REPO / "benchmarks" / "results" / "suite" / profile.name
+    if Path(results_dir).resolve() == default.resolve():  # the published results
+        doc = doc or REPO / "docs" / "results.md"
+        figures = figures or REPO / "docs" / "figures"
+    else:  # another run's results: its report stays beside them
+        doc = doc or Path(results_dir) / "results.md"
+        figures = figures or Path(results_dir) / "figures"
     text = render_markdown(profile, experiments, results)
     figs = []
     for name in experiments:

@@ -43,6 +43,11 @@ class SceneGraphConfig:
             ``"bfloat16"`` or ``"auto"`` (bfloat16 where the CPU has native bfloat16
             units, e.g. AMX: ~3× faster crop features, embeddings within 0.3 %); the
             cache key uses the resolved dtype, so a cache is never reused across them.
+        segmenter: checkpoint of the learned instance segmenter
+            (:mod:`sir_pyg.encoders.instance_segmenter`): nodes come from its predicted
+            masks, not the observation's segmentation (RGB-D alone); ``None`` uses the
+            simulator's masks. Trained by the ``pretrain`` stage when missing.
+        min_confidence: predicted instances below this mean probability are dropped.
     """
 
     modalities: tuple[str, ...] = ("label", "box")
@@ -62,8 +67,17 @@ class SceneGraphConfig:
     cloud_points: int = 1024
     workspace_bounds: tuple[tuple[float, float, float], ...] | None = None
     encoder_precision: str = "auto"
+    segmenter: str | None = None
+    min_confidence: float = 0.5
 
     def __post_init__(self) -> None:
+        if isinstance(self.min_confidence, bool) or not (
+            isinstance(self.min_confidence, (int, float)) and 0.0 <= self.min_confidence <= 1.0
+        ):
+            raise ValueError(
+                f"scene_graph.min_confidence must be a number in [0, 1], got "
+                f"{self.min_confidence!r}"
+            )
         if self.encoder_precision not in ENCODER_PRECISIONS:
             raise ValueError(
                 f"scene_graph.encoder_precision must be one of {ENCODER_PRECISIONS}, "
@@ -103,10 +117,15 @@ class SceneGraphConfig:
             opening=self.opening,
             num_points=self.num_points,
             encoder_precision=self.encoder_precision,
+            segmenter=self.segmenter,
+            min_confidence=self.min_confidence,
         )
 
     def uses(self, encoder: str) -> bool:
-        """Whether ``crop_encoder`` / ``point_encoder`` is used by these settings."""
+        """Whether ``crop_encoder`` / ``point_encoder`` / ``segmenter`` is used by these
+        settings."""
+        if encoder == "segmenter":
+            return self.representation == "graph" and self.segmenter is not None
         modality = {"crop_encoder": "crop", "point_encoder": "points"}[encoder]
         return self.representation == "graph" and modality in self.modalities
 
@@ -154,8 +173,10 @@ class SceneGraphConfig:
             payload["encoder_precision"] = str(resolve_precision(self.encoder_precision))
         else:  # no encoder runs: the setting changes nothing (and old keys stay valid)
             del payload["encoder_precision"]
-        for key in ("crop_encoder", "point_encoder"):
-            path = payload[key]
+        if self.segmenter is None:  # the simulator's masks: keys of older caches stay valid
+            del payload["segmenter"], payload["min_confidence"]
+        for key in ("crop_encoder", "point_encoder", "segmenter"):
+            path = payload.get(key)
             if path is not None and self.uses(key):
                 payload[key + "_sha256"] = _file_sha256(Path(path))
         blob = json.dumps(payload, sort_keys=True, default=list).encode()

@@ -15,6 +15,7 @@ from sir_pyg.data.scene_graph_config import SceneGraphConfig
 from sir_pyg.pretrain.crop_autoencoder import ENCODERS, CropPretrainModule
 from sir_pyg.pretrain.datamodule import ObjectDataModule
 from sir_pyg.pretrain.point_autoencoder import PointPretrainModule
+from sir_pyg.pretrain.segmenter import SegmenterTraining, train_segmenter
 
 #: The config key of the settings (``pretrain:`` beside ``data:`` in ``conf/sir.yaml``).
 KEY = "pretrain"
@@ -111,6 +112,7 @@ def pretrain_encoders(
     data_path: str | Path,
     scene_graph: SceneGraphConfig,
     settings: EncoderPretraining | None = None,
+    segmenter: SegmenterTraining | None = None,
 ) -> dict[str, Path]:
     """Make sure every encoder checkpoint that ``scene_graph`` names exists, training the
     missing ones from ``data_path`` with ``settings``. Idempotent: existing checkpoints are
@@ -121,13 +123,18 @@ def pretrain_encoders(
         scene_graph: the scene-graph settings (which modalities, which checkpoint paths).
         settings: how to train a missing one; ``None``: a missing one is an error.
             (default: ``None``)
+        segmenter: how to train a missing instance segmenter
+            (``scene_graph.segmenter``, :func:`~sir_pyg.pretrain.segmenter.train_segmenter`,
+            on the demo file's renders and segmentation); ``None``: a missing one is an
+            error. (default: ``None``)
 
     Returns:
-        ``{"crop_encoder": path, "point_encoder": path}`` for the encoders used.
+        ``{"crop_encoder": path, "point_encoder": path, "segmenter": path}`` for the
+        checkpoints used.
 
     Raises:
-        FileNotFoundError: an encoder is missing and ``settings`` is ``None``, or the demo
-            file is missing.
+        FileNotFoundError: a checkpoint is missing and its settings are ``None``, or the
+            demo file is missing.
     """
     done: dict[str, Path] = {}
     for kind, key, path, dim in (
@@ -152,4 +159,22 @@ def pretrain_encoders(
         rank_zero_info(f"pre-training the {kind} encoder -> {path}")
         kind_: EncoderKind = "crops" if kind == "crops" else "points"
         done[key] = ensure_encoder(kind_, path, data_path, dim, settings, list(scene_graph.cameras))
+    if scene_graph.uses("segmenter"):
+        assert scene_graph.segmenter is not None
+        seg_path = Path(scene_graph.segmenter)
+        if not seg_path.is_file():
+            if segmenter is None:
+                raise FileNotFoundError(
+                    f"segmenter checkpoint {str(seg_path)!r} (data.scene_graph.segmenter) does "
+                    "not exist; train it (python -m sir_pyg.pipeline pretrain) or set "
+                    "segmenter: (its training settings)"
+                )
+            if not Path(data_path).is_file():
+                raise FileNotFoundError(
+                    f"demo file {str(data_path)!r} does not exist: the segmenter is trained "
+                    "from it (run the collection stage first)"
+                )
+            rank_zero_info(f"training the instance segmenter -> {seg_path}")
+            train_segmenter(data_path, seg_path, segmenter, list(scene_graph.cameras))
+        done["segmenter"] = seg_path
     return done

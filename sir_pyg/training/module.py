@@ -387,6 +387,11 @@ def _comparable(hparams: Any) -> dict[str, Any]:
     except (ValueError, TypeError):
         settings = {}  # settings this version cannot read: compared as written
     hp.update(settings)
+    scene_graph = hp.get("scene_graph")
+    if isinstance(scene_graph, dict):
+        # Settings added to SceneGraphConfig later compare equal at their defaults.
+        defaults = dataclasses.asdict(SceneGraphConfig())
+        hp["scene_graph"] = {**defaults, **scene_graph}
     return {k: _plain(v) for k, v in hp.items()}
 
 

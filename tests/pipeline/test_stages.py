@@ -85,6 +85,32 @@ def test_pretrain_keeps_existing_encoders_and_names_missing_ones(
     assert not (tmp_path / "none.pt").exists()
 
 
+def test_pretrain_trains_a_missing_segmenter_and_the_graphs_come_from_it(
+    tiny_demo_file: Path, tmp_path: Path
+) -> None:
+    from sir_pyg.data.transforms.predicted_instances import PredictedInstances
+    from sir_pyg.pretrain.segmenter import SegmenterTraining
+
+    target = tmp_path / "segmenter.pt"
+    predicted = label_box(segmenter=str(target), min_confidence=0.0)
+    with pytest.raises(FileNotFoundError, match=r"data\.scene_graph\.segmenter.*segmenter:"):
+        pretrain_encoders(tiny_demo_file, predicted, None, None)
+    tiny = SegmenterTraining(every=7, epochs=1, batch_size=4, val_fraction=0.0)
+    done = pretrain_encoders(tiny_demo_file, predicted, None, tiny)
+    assert done == {"segmenter": target} and target.is_file()
+    stamp = target.stat().st_mtime_ns
+    assert pretrain_encoders(tiny_demo_file, predicted, None, tiny) == done  # kept as it is
+    assert target.stat().st_mtime_ns == stamp
+
+    chain = predicted.build_transform()
+    assert isinstance(chain.transforms[0], PredictedInstances)
+    assert predicted.digest() != label_box().digest()
+    # Without a segmenter the settings are left out of the key: older caches stay valid.
+    assert label_box(min_confidence=0.9).digest() == label_box().digest()
+    with pytest.raises(ValueError, match=r"scene_graph\.min_confidence must be a number"):
+        label_box(min_confidence=1.5)
+
+
 # --- cache --------------------------------------------------------------------------------------
 
 

@@ -72,7 +72,8 @@ def test_every_experiment_config_is_listed() -> None:
     assert {"variants/sir.yaml", "variants/fc_graph.yaml", "baselines/image.yaml"} <= set(
         EXPERIMENTS
     )
-    assert len(EXPERIMENTS) == 7 + 4 + 6 + 2 + 1
+    # variants, baselines, modalities, views, heads, the suite's base, predicted graphs
+    assert len(EXPERIMENTS) == 7 + 4 + 6 + 2 + 1 + 1 + 1
 
 
 @pytest.mark.parametrize("config", ["sir.yaml", *EXPERIMENTS])
@@ -91,7 +92,8 @@ def test_print_config(config: str, capsys: pytest.CaptureFixture[str]) -> None:
         for key, value in (own.get(section, {}).get("init_args") or {}).items():
             if not isinstance(value, dict):
                 assert printed[section]["init_args"][key] == value, (config, key)
-    assert printed["trainer"]["default_root_dir"] == own["trainer"]["default_root_dir"]
+    if "default_root_dir" in own.get("trainer", {}):  # the suite's base leaves it to cells
+        assert printed["trainer"]["default_root_dir"] == own["trainer"]["default_root_dir"]
 
 
 @pytest.mark.parametrize("config", ["sir.yaml", *EXPERIMENTS])
@@ -99,7 +101,13 @@ def test_fast_dev_run(
     config: str, tiny_demo_file: Path, tiny_crop_encoder: Path, tmp_path: Path
 ) -> None:
     extra = [] if config == "sir.yaml" else [config]
-    cli = main(tiny_args(tiny_demo_file, tiny_crop_encoder, tmp_path, *extra))
+    args = tiny_args(tiny_demo_file, tiny_crop_encoder, tmp_path, *extra)
+    if config == "graphs/predicted.yaml":  # a segmenter trained for the test, in tmp_path
+        args += ["--data.init_args.scene_graph.segmenter", str(tmp_path / "segmenter.pt"),
+                 "--data.init_args.scene_graph.min_confidence", "0.0",
+                 "--segmenter.epochs", "2", "--segmenter.every", "3",
+                 "--segmenter.batch_size", "4", "--segmenter.val_fraction", "0.0"]  # fmt: skip
+    cli = main(args)
     module = cli.model
     assert isinstance(module, PolicyModule)
     assert cli.trainer.state.finished
@@ -107,7 +115,7 @@ def test_fast_dev_run(
     dm = cli.datamodule
     assert module.hparams["goal_dim"] == dm.goal_dim == 64
     assert module.hparams["action_dim"] == dm.action_dim == 7
-    assert module.hparams["proprio_dim"] == dm.proprio_dim == 9
+    assert module.hparams["proprio_dim"] == dm.proprio_dim == (9 if dm.proprio else 0)
     assert module.hparams["node_dim"] == dm.node_dim
     assert module.policy.normalizer.fitted
     assert "train/loss" in cli.trainer.callback_metrics

@@ -53,6 +53,8 @@ def scene_graph_transform(
     opening: int = 3,
     num_points: int = 256,
     encoder_precision: str = "float32",
+    segmenter: str | None = None,
+    min_confidence: float = 0.5,
 ) -> Compose:
     """The standard chain: :class:`ExtractInstances` → the modality transforms → a builder.
 
@@ -67,12 +69,28 @@ def scene_graph_transform(
         min_pixels: minimum mask size after cleaning. (default: ``10``)
         opening: opening kernel size. (default: ``3``)
         num_points: points per object for ``points``. (default: ``256``)
+        segmenter: an :class:`~sir_pyg.encoders.instance_segmenter.InstanceSegmenter`
+            checkpoint: nodes come from its predicted masks
+            (:class:`~sir_pyg.data.transforms.predicted_instances.PredictedInstances`)
+            instead of the observation's segmentation. (default: ``None``)
+        min_confidence: with ``segmenter``, predicted instances below this mean
+            probability are dropped. (default: ``0.5``)
         encoder_precision: dtype of the encoders' inference copies when given as
             checkpoint paths: ``"float32"``, ``"bfloat16"`` or ``"auto"``
             (:func:`~sir_pyg.encoders.inference.resolve_precision`). (default: ``"float32"``)
     """
     mods = set(modalities)
-    chain: list[BaseTransform] = [ExtractInstances(cameras, min_pixels, opening)]
+    chain: list[BaseTransform]
+    if segmenter is not None:
+        from sir_pyg.data.transforms.predicted_instances import PredictedInstances
+
+        chain = [
+            PredictedInstances(
+                segmenter, cameras, min_pixels, opening, min_confidence=min_confidence
+            )
+        ]
+    else:
+        chain = [ExtractInstances(cameras, min_pixels, opening)]
     if "label" in mods:
         if vocabulary is None:
             raise ValueError("the 'label' modality needs a `vocabulary`")
