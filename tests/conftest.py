@@ -4,7 +4,7 @@ names, proprioception, 7-d actions) and an untrained crop encoder checkpoint."""
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -105,3 +105,13 @@ def data_work(monkeypatch: pytest.MonkeyPatch) -> list[str]:
     for stage in ("collect_demos", "pretrain_encoders", "build_cache"):  # what the CLI calls
         monkeypatch.setattr(f"sir_pyg.pipeline.{stage}", refuse(stage))
     return calls
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """One torch thread for a module: on a machine shared with other jobs, OpenMP's
+    spinning threads make small networks many times slower with two."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -45,14 +45,8 @@ from sir_pyg.encoders.instance_segmenter import InstanceSegmenter, Segmentation
 NAMES = ("table", "robot", "gripper", "cube_0", "cube_1", "cube_2", "cube_3")
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread: on a machine shared with other jobs, OpenMP's spinning threads
-    make these small networks many times slower with two."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+# One torch thread for these small networks (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class TruthStub:

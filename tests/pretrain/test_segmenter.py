@@ -29,14 +29,8 @@ NAMES = ("table", "robot", "gripper", "cube_0", "cube_1", "cube_2")
 TINY = SegmenterTraining(every=7, epochs=2, batch_size=4, val_fraction=0.0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One torch thread: on a machine shared with other jobs, OpenMP's spinning threads
-    make these small networks many times slower with two."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+# One torch thread for these small networks (tests/conftest.py).
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_frames_hold_every_view_and_its_label_target(tiny_demo_file: Path):

@@ -19,6 +19,41 @@ from sir_pyg.data.transforms.view_nodes import ViewNodes
 Views = dict[str, ViewNodes]
 
 
+def camera_jobs(
+    samples: list[Observation],
+    where: str,
+    cameras: list[str] | None,
+    allow_invalid_depth: bool,
+    require_segmentation: bool = True,
+) -> tuple[list[tuple[Observation, str]], list[int]]:
+    """Validate ``samples`` and list their views: ``(observation, camera)`` per view of
+    ``cameras`` (default: every camera of the observation) and the view count per sample.
+
+    Raises:
+        ObservationError: an observation breaks the contract, or lacks one of ``cameras``
+            (the message names ``where`` and the cameras).
+    """
+    prefix = f"{where}: " if where else ""
+    jobs: list[tuple[Observation, str]] = []
+    per_sample: list[int] = []
+    for data in samples:
+        obs = validate_observation(
+            data,
+            where,
+            allow_invalid_depth=allow_invalid_depth,
+            require_segmentation=require_segmentation,
+        )
+        names = cameras if cameras is not None else list(obs.cameras)
+        unknown = [cam for cam in names if cam not in obs.cameras]
+        if unknown:
+            raise ObservationError(
+                f"{prefix}cameras {unknown} are not in the observation (it has {list(obs.cameras)})"
+            )
+        jobs += [(obs, cam) for cam in names]
+        per_sample.append(len(names))
+    return jobs, per_sample
+
+
 def binary_opening(masks: Tensor, size: int) -> Tensor:
     """Morphological opening (erosion then dilation) of ``[N, H, W]`` bool masks with a
     ``size × size`` square, batched over masks; removes specks thinner than ``size``."""
@@ -100,19 +135,7 @@ class ExtractInstances(BaseTransform):
 
     def _extract(self, samples: list[Observation], where: str) -> list[Views]:
         prefix = f"{where}: " if where else ""
-        jobs: list[tuple[Observation, str]] = []
-        per_sample: list[int] = []
-        for data in samples:
-            obs = validate_observation(data, where, allow_invalid_depth=self.allow_invalid_depth)
-            cameras = self.cameras if self.cameras is not None else list(obs.cameras)
-            unknown = [cam for cam in cameras if cam not in obs.cameras]
-            if unknown:
-                raise ObservationError(
-                    f"{prefix}cameras {unknown} are not in the observation "
-                    f"(it has {list(obs.cameras)})"
-                )
-            jobs += [(obs, cam) for cam in cameras]
-            per_sample.append(len(cameras))
+        jobs, per_sample = camera_jobs(samples, where, self.cameras, self.allow_invalid_depth)
         found = self._instances_many(
             [np.asarray(o.cameras[cam].segmentation) for o, cam in jobs],
             # validated: every id of a segmentation is a key of its `id_to_name`

@@ -13,8 +13,8 @@ from torch import Tensor
 from torch_geometric.transforms import BaseTransform
 
 from sir_pyg import constants as c
-from sir_pyg.data.observation import Observation, ObservationError, validate_observation
-from sir_pyg.data.transforms.extract_instances import ExtractInstances, Views
+from sir_pyg.data.observation import Observation
+from sir_pyg.data.transforms.extract_instances import ExtractInstances, Views, camera_jobs
 from sir_pyg.data.transforms.view_nodes import ViewNodes
 from sir_pyg.encoders.inference import for_inference
 from sir_pyg.encoders.instance_segmenter import (
@@ -184,25 +184,9 @@ class PredictedInstances(BaseTransform):
         return self._predict(samples, "")
 
     def _predict(self, samples: list[Observation], where: str) -> list[Views]:
-        prefix = f"{where}: " if where else ""
-        jobs: list[tuple[Observation, str]] = []
-        per_sample: list[int] = []
-        for data in samples:
-            obs = validate_observation(
-                data,
-                where,
-                allow_invalid_depth=self.allow_invalid_depth,
-                require_segmentation=False,
-            )
-            cameras = self.cameras if self.cameras is not None else list(obs.cameras)
-            unknown = [cam for cam in cameras if cam not in obs.cameras]
-            if unknown:
-                raise ObservationError(
-                    f"{prefix}cameras {unknown} are not in the observation "
-                    f"(it has {list(obs.cameras)})"
-                )
-            jobs += [(obs, cam) for cam in cameras]
-            per_sample.append(len(cameras))
+        jobs, per_sample = camera_jobs(
+            samples, where, self.cameras, self.allow_invalid_depth, require_segmentation=False
+        )
         found = self._segment_views(
             [o.cameras[cam].rgb for o, cam in jobs], [o.cameras[cam].depth for o, cam in jobs]
         )
