@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import platform
 import shutil
 import signal
 import subprocess
@@ -25,6 +24,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from benchmarks._machine import machine_info
 from benchmarks.suite.cells import (
     DONE,
     FIT_DONE,
@@ -138,15 +138,11 @@ def _commit() -> str:
 
 
 def _machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} cores"
+    info = machine_info()
+    model = info.get("cpu_model", info["arch"])
+    if "cpu_family_model" in info:
+        model += f" (family/model {info['cpu_family_model']})"
+    return f"{model}, {info['cpu_count']} cores"
 
 
 def _lightning() -> list[str]:

@@ -32,7 +32,7 @@ from torch import nn
 from sir_pyg.encoders import crop_decoder, pointnet, resnet8, resnet18  # noqa: F401
 from sir_pyg.encoders._registry import ENCODER_REGISTRY, build_module, module_spec
 
-__all__ = ["load_encoder", "read_checkpoint", "save_encoder"]
+__all__ = ["atomic_torch_save", "load_encoder", "read_checkpoint", "save_encoder"]
 
 _RESERVED = ("class", "config", "sir_pyg_version")
 
@@ -102,11 +102,19 @@ def save_encoder(
             **extra,
         },
     }
+    atomic_torch_save(checkpoint, path)
+    return path
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
+    """``torch.save`` through a temporary file in the same folder and a rename: a kill
+    leaves the old file or the new one, never a truncated one."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as handle:
-            torch.save(checkpoint, handle)
+            torch.save(obj, handle)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,7 +33,7 @@ from torch.utils.data import Dataset
 from sir_pyg.data.datamodule import split_demos
 from sir_pyg.data.hdf5 import DemoReader
 from sir_pyg.data.observation import validate_observation
-from sir_pyg.encoders.checkpoint import read_checkpoint
+from sir_pyg.encoders.checkpoint import atomic_torch_save, read_checkpoint
 from sir_pyg.encoders.instance_segmenter import (
     SEGMENTER_ARCHS,
     InstanceSegmenter,
@@ -382,18 +381,6 @@ def _recalibrate_batch_norm(
         model.eval()
 
 
-def _save_atomic(payload: dict[str, Any], path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            torch.save(payload, handle)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _check_existing(target: Path, record: dict[str, Any]) -> bool:
     """Whether ``target`` is a finished run of ``record`` (raises if it is another one)."""
     if not target.exists():
@@ -526,7 +513,7 @@ def train_segmenter(
                 optimizer.step()
                 bar.update(1)
                 bar.set_postfix_str(f"epoch {epoch + 1}/{settings.epochs} loss {loss.item():.3f}")
-            _save_atomic(
+            atomic_torch_save(
                 {
                     "format": _RESUME_FORMAT,
                     "training": record,

@@ -169,7 +169,7 @@ def test_a_killed_run_resumes_from_its_last_epoch_and_ends_as_an_uninterrupted_o
     trained: Path, tiny_demo_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ):
     out = tmp_path / "killed.pt"
-    save = seg_module._save_atomic
+    save = seg_module.atomic_torch_save
     saved: list[int] = []
 
     def save_then_die(payload: dict, path: Path) -> None:
@@ -177,11 +177,11 @@ def test_a_killed_run_resumes_from_its_last_epoch_and_ends_as_an_uninterrupted_o
         saved.append(payload["epoch"])
         raise KeyboardInterrupt  # killed right after the first epoch's state is written
 
-    monkeypatch.setattr(seg_module, "_save_atomic", save_then_die)
+    monkeypatch.setattr(seg_module, "atomic_torch_save", save_then_die)
     with pytest.raises(KeyboardInterrupt):
         train_segmenter(tiny_demo_file, out, TINY, progress=False)
     assert saved == [1] and resume_path(out).exists() and not out.exists()
-    monkeypatch.setattr(seg_module, "_save_atomic", save)
+    monkeypatch.setattr(seg_module, "atomic_torch_save", save)
 
     # a resume file of other settings is refused, naming them
     with pytest.raises(ValueError, match=r"resume file .* other settings .*segmenter\.lr"):

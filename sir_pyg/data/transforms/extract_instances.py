@@ -54,6 +54,31 @@ def camera_jobs(
     return jobs, per_sample
 
 
+def view_nodes(
+    obs: Observation, cam: str, masks: Tensor, ids: Tensor, boxes: Tensor, names: list[str]
+) -> ViewNodes:
+    """The node set of camera ``cam`` of ``obs``: its instances' ``masks [N, H, W]``,
+    ``ids [N]``, ``boxes [N, 4]`` and ``names``, with the frame's images and matrices."""
+    frame = obs.cameras[cam]
+    view = ViewNodes(
+        mask=masks,
+        instance=ids,
+        box=boxes,
+        relevant=torch.from_numpy(
+            np.fromiter((n in obs.relevant for n in names), bool, len(names))
+        ),
+        rgb=torch.from_numpy(np.ascontiguousarray(frame.rgb)),
+        depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
+        # Shared with the observation, as torch.as_tensor would (2× cheaper).
+        intrinsics=torch.from_numpy(np.asarray(frame.intrinsics, dtype=np.float64)),
+        extrinsics=torch.from_numpy(np.asarray(frame.extrinsics, dtype=np.float64)),
+        instruction=obs.instruction,
+        task=obs.task,
+    )
+    view[c.NAMES] = names
+    return view
+
+
 def binary_opening(masks: Tensor, size: int) -> Tensor:
     """Morphological opening (erosion then dilation) of ``[N, H, W]`` bool masks with a
     ``size × size`` square, batched over masks; removes specks thinner than ``size``."""
@@ -146,24 +171,15 @@ class ExtractInstances(BaseTransform):
         for count in per_sample:
             views: Views = {}
             for (obs, cam), (masks, ids, boxes) in itertools.islice(it, count):
-                frame = obs.cameras[cam]
                 names = [obs.id_to_name[i] for i in ids.tolist()]
-                views[cam] = ViewNodes(
-                    mask=torch.from_numpy(masks),
-                    instance=torch.from_numpy(ids),
-                    box=torch.from_numpy(boxes),
-                    relevant=torch.from_numpy(
-                        np.fromiter((n in obs.relevant for n in names), bool, len(names))
-                    ),
-                    rgb=torch.from_numpy(np.ascontiguousarray(frame.rgb)),
-                    depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
-                    # Shared with the observation, as torch.as_tensor would (2× cheaper).
-                    intrinsics=torch.from_numpy(np.asarray(frame.intrinsics, dtype=np.float64)),
-                    extrinsics=torch.from_numpy(np.asarray(frame.extrinsics, dtype=np.float64)),
-                    instruction=obs.instruction,
-                    task=obs.task,
+                views[cam] = view_nodes(
+                    obs,
+                    cam,
+                    torch.from_numpy(masks),
+                    torch.from_numpy(ids),
+                    torch.from_numpy(boxes),
+                    names,
                 )
-                views[cam][c.NAMES] = names
             if all(v.num_nodes == 0 for v in views.values()):
                 raise ObservationError(
                     f"{prefix}no instance is visible in any of the cameras {list(views)} "

@@ -12,10 +12,13 @@ import torch
 from torch import Tensor
 from torch_geometric.transforms import BaseTransform
 
-from sir_pyg import constants as c
 from sir_pyg.data.observation import Observation
-from sir_pyg.data.transforms.extract_instances import ExtractInstances, Views, camera_jobs
-from sir_pyg.data.transforms.view_nodes import ViewNodes
+from sir_pyg.data.transforms.extract_instances import (
+    ExtractInstances,
+    Views,
+    camera_jobs,
+    view_nodes,
+)
 from sir_pyg.encoders.inference import for_inference
 from sir_pyg.encoders.instance_segmenter import (
     COMPONENT_RULES,
@@ -198,21 +201,7 @@ class PredictedInstances(BaseTransform):
             for (obs, cam), (masks, ids, boxes, conf) in itertools.islice(it, count):
                 frame = obs.cameras[cam]
                 names = [labels[i - 1] for i in ids.tolist()]
-                view = ViewNodes(
-                    mask=masks,
-                    instance=ids,
-                    box=boxes,
-                    relevant=torch.from_numpy(
-                        np.fromiter((n in obs.relevant for n in names), bool, len(names))
-                    ),
-                    rgb=torch.from_numpy(np.ascontiguousarray(frame.rgb)),
-                    depth=torch.from_numpy(np.ascontiguousarray(frame.depth, dtype=np.float32)),
-                    intrinsics=torch.from_numpy(np.asarray(frame.intrinsics, dtype=np.float64)),
-                    extrinsics=torch.from_numpy(np.asarray(frame.extrinsics, dtype=np.float64)),
-                    instruction=obs.instruction,
-                    task=obs.task,
-                )
-                view[c.NAMES] = names
+                view = view_nodes(obs, cam, masks, ids, boxes, names)
                 view[CONFIDENCE] = conf
                 if frame.segmentation is not None:
                     matched, relevant = self._match(obs, frame.segmentation, masks)
