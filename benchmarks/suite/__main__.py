@@ -35,6 +35,12 @@ def _parser() -> argparse.ArgumentParser:
             default=None,
             help=f"comma-separated experiments (default: the profile's): {list(EXPERIMENTS)}",
         )
+        q.add_argument(
+            "--rows",
+            default=None,
+            help="comma-separated rows: only these cells of the chosen experiments, in this "
+            "order (default: every row)",
+        )
         q.add_argument("--root", default=None, help="run directory (runs/suite/<profile>)")
         q.add_argument(
             "--results",
@@ -99,6 +105,8 @@ def _dispatch(args: argparse.Namespace) -> int:
     experiments = profiles.select_experiments(profile, only)
     root, results = _paths(args)
     cells = runner.plan_cells(profile, experiments, root)
+    if args.rows:
+        cells = runner.select_rows(cells, [r.strip() for r in args.rows.split(",") if r.strip()])
     if args.command == "status":
         print(status_table(cells))
         return 0

@@ -53,6 +53,7 @@ __all__ = [
     "plan_cells",
     "prepare_data",
     "run_cells",
+    "select_rows",
 ]
 
 #: The profile's demo file, relative to its run directory.
@@ -121,6 +122,21 @@ def plan_cells(profile: Profile, experiments: Sequence[str], root: Path) -> list
             )
             cells.append(Cell(root, spec))
     return cells
+
+
+def select_rows(cells: Sequence[Cell], rows: Sequence[str]) -> list[Cell]:
+    """The cells of ``rows``, in the order of ``rows`` (seeds in plan order): a part of a run,
+    e.g. the rows that calibrate a profile first. The report still reads every done cell.
+
+    Raises:
+        ValueError: a row that is not a row of the planned experiments (the message lists
+            them).
+    """
+    planned = list(dict.fromkeys(c.spec.row for c in cells))
+    unknown = [r for r in rows if r not in planned]
+    if unknown:
+        raise ValueError(f"rows {unknown} are not in the chosen experiments; their rows: {planned}")
+    return [c for r in dict.fromkeys(rows) for c in cells if c.spec.row == r]
 
 
 # -- one cell ----------------------------------------------------------------------------------

@@ -281,6 +281,19 @@ def test_command_line_errors_are_one_line(capsys: pytest.CaptureFixture[str]) ->
     ]
     assert suite_main(["status", "--profile", "smoke", "--only", "main,nope"]) == 2
     assert "unknown experiments ['nope']" in capsys.readouterr().err
+    assert suite_main(["status", "--profile", "smoke", "--only", "main", "--rows", "topk"]) == 2
+    assert "rows ['topk'] are not in the chosen experiments" in capsys.readouterr().err
+
+
+def test_rows_select_cells_in_the_order_given(tmp_path: Path) -> None:
+    cells = runner.plan_cells(QUICK, ["main", "sparsification"], tmp_path)
+    chosen = runner.select_rows(cells, ["topk", "sir_bce", "topk"])
+    assert [(c.spec.row, c.spec.seed) for c in chosen] == [
+        ("topk", s) for s in QUICK.seeds
+    ] + [("sir_bce", s) for s in QUICK.seeds]
+    # the same cells (same directories and plans) as the full plan's
+    full = {c.name: c.spec.fingerprint() for c in cells}
+    assert all(full[c.name] == c.spec.fingerprint() for c in chosen)
 
 
 # -- end to end --------------------------------------------------------------------------------
