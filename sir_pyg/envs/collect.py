@@ -346,9 +346,10 @@ class _Worker:
     """Fills demo slots on one ``render=True`` env, that of the current task (the previous
     task's env is closed when the task changes: each holds about 0.5 GB)."""
 
-    def __init__(self, cameras: Sequence[str], image_size: int) -> None:
+    def __init__(self, cameras: Sequence[str], image_size: int, distractors: int = 0) -> None:
         self.cameras = tuple(cameras)
         self.image_size = image_size
+        self.distractors = distractors
         self._task: str | None = None
         self._env: TabletopTask | None = None
 
@@ -358,7 +359,12 @@ class _Worker:
             from sir_pyg.envs.make_env import make_env
 
             self._env = make_env(
-                task, seed=0, cameras=self.cameras, image_size=self.image_size, render=True
+                task,
+                seed=0,
+                cameras=self.cameras,
+                image_size=self.image_size,
+                render=True,
+                distractors=self.distractors,
             )
             self._task = task
         return self._env
@@ -392,10 +398,10 @@ class _Worker:
 _WORKER: _Worker | None = None
 
 
-def _init_worker(cameras: Sequence[str], image_size: int) -> None:
+def _init_worker(cameras: Sequence[str], image_size: int, distractors: int = 0) -> None:
     global _WORKER
     ensure_gl_backend()
-    _WORKER = _Worker(cameras, image_size)
+    _WORKER = _Worker(cameras, image_size, distractors)
 
 
 def _worker_job(job: _Job) -> _SlotResult:
@@ -409,13 +415,14 @@ def _slot_results(
     image_size: int,
     workers: int,
     slot_timeout: float | None = None,
+    distractors: int = 0,
 ) -> Iterator[_SlotResult]:
     """One :class:`_SlotResult` per job, in the order of ``jobs`` (so the file's demo order
     does not depend on which worker was faster)."""
     if not jobs:
         return
     if workers <= 1:
-        worker = _Worker(cameras, image_size)
+        worker = _Worker(cameras, image_size, distractors)
         try:
             for job in jobs:
                 yield worker.run(job)
@@ -430,7 +437,7 @@ def _slot_results(
         with WorkerPool(
             min(workers, len(jobs)),
             _init_worker,
-            (tuple(cameras), image_size),
+            (tuple(cameras), image_size, distractors),
             timeout=slot_timeout,
             name="collection",
             job_name="a demo slot",
@@ -532,6 +539,7 @@ def collect(
     compression: str | None = "lzf",
     on_demo: Callable[[str, Episode], None] | None = None,
     slot_timeout: float | None = SLOT_TIMEOUT_S,
+    distractors: int = 0,
 ) -> CollectionReport:
     """Collect ``demos_per_task`` successful expert demos of each task into ``out``.
 
@@ -554,6 +562,10 @@ def collect(
             killed as hung (the slot is then retried once, then left empty and listed in
             :attr:`CollectionReport.worker_failures`); ``None``: no limit; unused with
             ``workers=1``. (default: :data:`SLOT_TIMEOUT_S`)
+        distractors: unseen distractor objects in every scene (0-9, placed by the
+            environment's reset from the episode seed), for held-out quality data such as
+            the segmenter's; recorded in the file's ``env_args``, so a file is never
+            continued with another count. (default: ``0``)
 
     Returns:
         The :class:`CollectionReport`.
@@ -578,6 +590,8 @@ def collect(
     ):
         if not isinstance(value, int) or value < 1:
             raise ValueError(f"{what} must be an integer >= 1, got {value!r}")
+    if isinstance(distractors, bool) or not isinstance(distractors, int) or distractors < 0:
+        raise ValueError(f"distractors must be an integer >= 0, got {distractors!r}")
     if seed < 0 or noise < 0:
         raise ValueError(f"seed and noise must be >= 0, got seed={seed}, noise={noise}")
     if slot_timeout is not None and not slot_timeout > 0:
@@ -586,7 +600,13 @@ def collect(
     ensure_gl_backend()
     path = Path(out)
     path.parent.mkdir(parents=True, exist_ok=True)
-    env_args = {"env_name": ENV_NAME, "cameras": list(cams), "image_size": image_size}
+    env_args: dict[str, Any] = {
+        "env_name": ENV_NAME,
+        "cameras": list(cams),
+        "image_size": image_size,
+    }
+    if distractors:  # absent for 0: files written before the option stay continuable
+        env_args["distractors"] = distractors
     # Open (and clean) the file first: it checks env_args and drops half-written demos.
     DemoWriter(path, env_args=env_args, compression=compression).close()
     check_collection_settings(path, noise, seed)
@@ -605,7 +625,9 @@ def collect(
     bar = progress_bar(len(jobs), "demos", unit="demo", enabled=progress)
     try:
         with DemoWriter(path, env_args=env_args, compression=compression) as writer:
-            for res in _slot_results(jobs, cams, image_size, workers, slot_timeout):
+            for res in _slot_results(
+                jobs, cams, image_size, workers, slot_timeout, distractors
+            ):
                 counts = report.tasks[res.job.task]
                 counts.failed += res.failed
                 report.physics_time_s += res.physics_s
@@ -761,6 +783,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, help="expert action-noise std")
     p.add_argument("--max-steps", type=int, default=200, help="control steps per attempt")
     p.add_argument("--max-attempts", type=int, default=5, help="attempts per demo slot")
+    p.add_argument(
+        "--distractors",
+        type=int,
+        default=0,
+        help="unseen distractor objects per scene (0-9; held-out quality data)",
+    )
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     p.add_argument(
         "--slot-timeout",
@@ -810,6 +838,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=not args.no_progress,
             max_attempts=args.max_attempts,
             slot_timeout=args.slot_timeout or None,
+            distractors=args.distractors,
         )
     except Exception as err:  # every failure is reported as one, never as "partial"
         message = f"{type(err).__name__}: {err}" if not isinstance(err, ValueError) else str(err)

@@ -90,6 +90,15 @@ class ActionHead(nn.Module, abc.ABC):
     def sample(self, cond: Tensor, generator: Any | None = None) -> Tensor:
         """Normalised action chunks ``[B, T, Da]``."""
 
+    def sample_with_grad(self, cond: Tensor, generator: Any | None = None) -> Tensor:
+        """:meth:`sample` with autograd enabled, drawing the same random numbers from the
+        same ``generator`` state (gradient attributions replay a plan with it).
+
+        Raises:
+            NotImplementedError: the head has no differentiable sampler.
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no differentiable sampler")
+
 
 @dataclass
 class ViewSubgraph:

@@ -271,6 +271,11 @@ class BCTransformerHead(ActionHead):
         ``torch.Generator``, a mode drawn from the mixture weights and a Gaussian sample of
         it (reproducible per generator state).
         """
+        return self.sample_with_grad(cond, generator)
+
+    def sample_with_grad(self, cond: Tensor, generator: Any | None = None) -> Tensor:
+        """:meth:`sample` with autograd (the same draws from the same ``generator``
+        state): gradients reach ``cond`` through the chosen modes' means and stds."""
         out = self(cond)
         if isinstance(out, Tensor):
             return out

@@ -361,11 +361,15 @@ class DiffusionHead(ActionHead):
         per_sample = (err * m).sum(1) / m.sum(1).clamp_min(1)
         return (weight * per_sample).mean()
 
+    def _noise(self, cond: Tensor, generator: Any | None) -> Tensor:
+        """The sampler's unit noise ``[B, T, Da]`` (the one draw from ``generator``)."""
+        shape = (cond.size(0), self.chunk, self.action_dim)
+        return torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype)
+
     @torch.no_grad()
     def sample(self, cond: Tensor, generator: Any | None = None) -> Tensor:
         self._check(cond)
-        shape = (cond.size(0), self.chunk, self.action_dim)
-        noise = torch.randn(shape, generator=generator, device=cond.device, dtype=cond.dtype)
+        noise = self._noise(cond, generator)
         compiled = self.__dict__.get("_compiled_sampler")
         if compiled is not None and not self.training:
             try:
@@ -374,6 +378,12 @@ class DiffusionHead(ActionHead):
             except CompileGaveUpError:  # no working compiler here: sample eagerly from now on
                 self.__dict__["_compiled_sampler"] = None
         return self._integrate(cond, noise)
+
+    def sample_with_grad(self, cond: Tensor, generator: Any | None = None) -> Tensor:
+        """:meth:`sample` with autograd: the same noise from the same ``generator`` state,
+        integrated eagerly (never the compiled sampler), so gradients reach ``cond``."""
+        self._check(cond)
+        return self._integrate(cond, self._noise(cond, generator))
 
     def _integrate(self, cond: Tensor, noise: Tensor) -> Tensor:
         """The sampler from unit noise ``[B, T, Da]``: tensor code only (no data-dependent

@@ -438,3 +438,30 @@ def test_a_slot_whose_worker_dies_twice_is_left_empty_and_listed(
     }
     assert f"lift_red_cube slot 1: {reason}" in str(report)
     assert collect_mod.existing_slots(out) == set()  # a re-run collects both again
+
+
+def test_distractor_scenes_are_collected_and_never_mixed_with_plain_ones(tmp_path: Path) -> None:
+    pytest.importorskip("robosuite")
+    from sir_pyg.data.hdf5 import DemoReader
+    from sir_pyg.envs.scene import DISTRACTOR_OBJECTS
+
+    out = tmp_path / "distractors.hdf5"
+    kw: dict[str, Any] = {"cameras": CAMS, "image_size": SIZE, "progress": False}
+    assert collect(out, ["lift_red_cube"], 1, distractors=3, **kw).written == 1
+    with DemoReader(out) as r:
+        (key,) = r.demo_keys
+        meta = r.episode_meta(key)
+        names = set(meta.id_to_name.values())
+        seg = r.observation(key, 0).cameras[CAMS[0]].segmentation
+    wanted = {o.name for o in DISTRACTOR_OBJECTS[:3]}
+    assert wanted <= names, names
+    assert meta.relevant == frozenset({"red_cube", "robot", "gripper"})
+    assert not wanted & meta.relevant
+    # at least one distractor is visible in the first view's segmentation
+    visible = {meta.id_to_name.get(int(i)) for i in np.unique(seg)}
+    assert visible & wanted
+    # the count is part of the file's environment: continuing with another is refused
+    with pytest.raises(ValueError, match="env_args"):
+        collect(out, ["lift_red_cube"], 2, **kw)
+    with pytest.raises(ValueError, match="distractors must be an integer >= 0, got -1"):
+        collect(tmp_path / "bad.hdf5", ["lift_red_cube"], 1, distractors=-1, **kw)
