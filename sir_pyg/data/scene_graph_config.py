@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
+from typing import Any
 
 from torch_geometric.transforms import BaseTransform, Compose
 
@@ -90,6 +91,23 @@ class SceneGraphConfig:
             )
         if self.views not in ("split", "fusion"):
             raise ValueError(f"scene_graph.views must be 'split' or 'fusion', got {self.views!r}")
+
+    @classmethod
+    def from_dict(cls, settings: dict[str, Any]) -> SceneGraphConfig:
+        """The config of plain settings (a checkpoint's ``scene_graph`` hyperparameters:
+        lists where the fields hold tuples).
+
+        Raises:
+            ValueError: an unknown setting (named), or an invalid value.
+        """
+        unknown = sorted(set(settings) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"scene_graph: unknown settings {unknown}")
+
+        def conv(v: Any) -> Any:
+            return tuple(conv(x) for x in v) if isinstance(v, list) else v
+
+        return cls(**{k: conv(v) for k, v in settings.items()})
 
     @property
     def single(self) -> bool:

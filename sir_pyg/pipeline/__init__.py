@@ -23,7 +23,11 @@ after it. ``python -m sir_pyg.pipeline <stage> ...`` runs one stage on its own.
 
 from sir_pyg.pipeline.cache import build_cache
 from sir_pyg.pipeline.collect import CollectionOutcome, DemoCollection, collect_demos
-from sir_pyg.pipeline.evaluate import checkpoint_agent_factory, evaluate_checkpoint
+from sir_pyg.pipeline.evaluate import (
+    checkpoint_agent_factory,
+    evaluate_checkpoint,
+    override_scene_graph,
+)
 from sir_pyg.pipeline.pretrain import EncoderPretraining, ensure_encoder, pretrain_encoders
 from sir_pyg.pipeline.report import report_rollouts, rollout_files
 
@@ -36,6 +40,7 @@ __all__ = [
     "collect_demos",
     "ensure_encoder",
     "evaluate_checkpoint",
+    "override_scene_graph",
     "pretrain_encoders",
     "report_rollouts",
     "rollout_files",

@@ -9,9 +9,11 @@ other tasks, seeds or distractor counts.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
+from sir_pyg.data.scene_graph_config import SceneGraphConfig
 from sir_pyg.envs.protocol import EnvFactory
 from sir_pyg.eval.runner import RolloutResults, run
 from sir_pyg.safe_load import load_torch_file
@@ -37,6 +39,30 @@ def checkpoint_agent_factory(
     return AgentFactory(ckpt["hyper_parameters"], ckpt["state_dict"], seed=seed, compile=compile)
 
 
+#: Scene-graph settings an evaluation may replace: they change how nodes are found, not the
+#: sizes of what the policy reads.
+EVALUATION_SCENE_GRAPH_KEYS = ("segmenter", "min_confidence", "min_pixels", "opening")
+
+
+def override_scene_graph(settings: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:
+    """The checkpoint's scene-graph ``settings`` (a plain dict) with ``changes`` applied,
+    checked by building the :class:`~sir_pyg.data.scene_graph_config.SceneGraphConfig`.
+
+    Raises:
+        ValueError: a key of ``changes`` outside :data:`EVALUATION_SCENE_GRAPH_KEYS` (naming
+            it), or an invalid value (the config's own error).
+    """
+    bad = sorted(set(changes) - set(EVALUATION_SCENE_GRAPH_KEYS))
+    if bad:
+        raise ValueError(
+            f"scene_graph overrides {bad} cannot change at evaluation (the policy was trained "
+            f"on them); allowed: {list(EVALUATION_SCENE_GRAPH_KEYS)}"
+        )
+    merged = {**dict(settings), **dict(changes)}
+    SceneGraphConfig.from_dict(merged)  # validates
+    return merged
+
+
 def evaluate_checkpoint(
     checkpoint: str | Path,
     out: str | Path,
@@ -51,6 +77,7 @@ def evaluate_checkpoint(
     compile: bool = False,
     progress: bool = True,
     env_factory: EnvFactory | None = None,
+    scene_graph: Mapping[str, Any] | None = None,
 ) -> RolloutResults:
     """Roll out ``checkpoint`` on ``episodes`` seeded episodes of each task and distractor
     count, appending the records to ``out``.
@@ -72,9 +99,23 @@ def evaluate_checkpoint(
         compile: compile the policy's inference paths. (default: ``False``)
         progress: progress bar. (default: ``True``)
         env_factory: the environments. (default: ``None``, the embedded tabletop suite)
+        scene_graph: settings of the checkpoint's scene-graph transform to replace for this
+            evaluation (:class:`~sir_pyg.data.scene_graph_config.SceneGraphConfig` fields),
+            e.g. ``{"segmenter": "data/encoders/segmenter.pt"}``: a policy trained on
+            ground-truth graphs evaluated on predicted ones. Settings that change the
+            policy's input sizes (modalities, views, crop encoder) are refused. (default:
+            ``None``)
+
+    Raises:
+        ValueError: ``scene_graph`` names an unknown or an input-changing setting.
     """
     factory = checkpoint_agent_factory(checkpoint, compile=compile)
     name = model or model_name(factory.hparams)
+    if scene_graph:
+        factory.hparams = {
+            **factory.hparams,
+            "scene_graph": override_scene_graph(factory.hparams["scene_graph"], scene_graph),
+        }
     sg = factory.hparams.get("scene_graph") or {}
     cameras = sg.get("cameras") if isinstance(sg, dict) else None
     return run(

@@ -133,7 +133,7 @@ class PolicyModule(L.LightningModule):
             raise ValueError(f"model.head must be one of {HEADS}, got {head!r}")
         views = list(views) if views is not None else ["agentview_left", "agentview_right"]
         if isinstance(scene_graph, dict):
-            scene_graph = SceneGraphConfig(**_tuples(scene_graph))
+            scene_graph = SceneGraphConfig.from_dict(scene_graph)
         settings = resolve_settings(
             observation,
             head,
@@ -404,18 +404,6 @@ def _plain(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_plain(v) for v in value]
     return value
-
-
-def _tuples(d: dict[str, Any]) -> dict[str, Any]:
-    fields = {f.name for f in dataclasses.fields(SceneGraphConfig)}
-    unknown = sorted(set(d) - fields)
-    if unknown:
-        raise ValueError(f"scene_graph: unknown settings {unknown}")
-
-    def conv(v: Any) -> Any:
-        return tuple(conv(x) for x in v) if isinstance(v, list) else v
-
-    return {k: conv(v) for k, v in d.items()}
 
 
 def load_agent(

@@ -20,6 +20,7 @@ from sir_pyg.pipeline import (
     build_cache,
     checkpoint_agent_factory,
     evaluate_checkpoint,
+    override_scene_graph,
     pretrain_encoders,
     report_rollouts,
     rollout_files,
@@ -213,7 +214,7 @@ def test_fit_runs_pretrain_and_cache_before_fitting_then_reports(
     calls: list[dict[str, Any]] = []
 
     def fake_run(agent_factory: Any, tasks: list[str], episodes: int, **kwargs: Any) -> str:
-        calls.append({"tasks": tasks, "episodes": episodes, **kwargs})
+        calls.append({"factory": agent_factory, "tasks": tasks, "episodes": episodes, **kwargs})
         return "results"
 
     monkeypatch.setattr("sir_pyg.pipeline.evaluate.run", fake_run)
@@ -224,6 +225,21 @@ def test_fit_runs_pretrain_and_cache_before_fitting_then_reports(
     assert call["tasks"] == ["lift_red_cube"] and call["episodes"] == 2
     assert call["workers"] == 2 and call["out"] == out and call["model"] == "sir"
     assert call["cameras"] == list(cli.datamodule.scene_graph.cameras)
+
+    # Scene-graph settings that only change how nodes are found can be replaced for one
+    # evaluation (a policy trained on ground-truth graphs run on predicted ones) ...
+    evaluate_checkpoint(ckpt, out, tasks=["lift_red_cube"], scene_graph={"min_confidence": 0.7})
+    # ... the factory handed to the runner carries them, the rest unchanged
+    settings = factory.hparams["scene_graph"]
+    assert settings["min_confidence"] == 0.5
+    assert calls[-1]["factory"].hparams["scene_graph"] == {**settings, "min_confidence": 0.7}
+    assert calls[-1]["factory"]().config.min_confidence == 0.7
+    assert override_scene_graph(settings, {}) == settings
+    # ... but not the settings the policy's inputs depend on, nor invalid values
+    with pytest.raises(ValueError, match=r"overrides \['views'\] cannot change at evaluation"):
+        evaluate_checkpoint(ckpt, out, scene_graph={"views": "fusion"})
+    with pytest.raises(ValueError, match="min_confidence must be a number in"):
+        evaluate_checkpoint(ckpt, out, scene_graph={"min_confidence": 2.0})
 
 
 def test_evaluate_refuses_what_is_not_a_policy_checkpoint(tmp_path: Path) -> None:
