@@ -625,9 +625,7 @@ def collect(
     bar = progress_bar(len(jobs), "demos", unit="demo", enabled=progress)
     try:
         with DemoWriter(path, env_args=env_args, compression=compression) as writer:
-            for res in _slot_results(
-                jobs, cams, image_size, workers, slot_timeout, distractors
-            ):
+            for res in _slot_results(jobs, cams, image_size, workers, slot_timeout, distractors):
                 counts = report.tasks[res.job.task]
                 counts.failed += res.failed
                 report.physics_time_s += res.physics_s
