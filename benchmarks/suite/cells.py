@@ -22,7 +22,7 @@ import json
 import os
 import socket
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -96,6 +96,10 @@ class CellSpec:
             (``{0: all seeds}`` plus, for rows of a distractor experiment, the 3-9 setting).
         eval_workers: rollout processes.
         timeout: seconds the cell may take.
+        predicted: derived row → the evaluation seeds its checkpoint also runs with the
+            segmenter's scene graphs (no distractors; ``rollouts_predicted.jsonl``): the
+            rows whose :attr:`~benchmarks.suite.profiles.Row.evaluated_from` is this
+            cell's row. (default: none)
     """
 
     profile: str
@@ -108,6 +112,7 @@ class CellSpec:
     distractor_seeds: dict[int, tuple[int, ...]]
     eval_workers: int
     timeout: float
+    predicted: dict[str, tuple[int, ...]] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -119,6 +124,10 @@ class CellSpec:
         d["tasks"] = list(self.tasks)
         d["eval_seeds"] = list(self.eval_seeds)
         d["distractor_seeds"] = {str(k): list(v) for k, v in self.distractor_seeds.items()}
+        if self.predicted:
+            d["predicted"] = {k: list(v) for k, v in self.predicted.items()}
+        else:  # absent: the specs (and fingerprints) of cells without it stay as they were
+            del d["predicted"]
         return d
 
     @classmethod
@@ -137,6 +146,9 @@ class CellSpec:
                 },
                 eval_workers=int(d["eval_workers"]),
                 timeout=float(d["timeout"]),
+                predicted={
+                    str(k): tuple(int(s) for s in v) for k, v in d.get("predicted", {}).items()
+                },
             )
         except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise ValueError(f"not a cell spec: {type(err).__name__}: {err}") from None

@@ -50,6 +50,9 @@ class Row:
         kind: ``"graph"``, ``"image"`` or ``"pointcloud"`` (image rows may train fewer
             epochs: :attr:`Profile.image_epochs`).
         note: what the row changes, for the tables' legend.
+        evaluated_from: for a row that trains nothing: the row whose checkpoints it
+            evaluates with other scene-graph settings (:data:`PREDICTED_EVALUATION`), in
+            that row's cells. (default: ``None``)
     """
 
     name: str
@@ -58,6 +61,7 @@ class Row:
     overrides: tuple[str, ...] = ()
     kind: str = "graph"
     note: str = ""
+    evaluated_from: str | None = None
 
 
 _BC = "heads/bc_transformer.yaml"
@@ -97,11 +101,22 @@ ROWS: dict[str, Row] = {
         Row("fc_graph_predicted", "FC-Graph (predicted graphs)",
             ("variants/fc_graph.yaml", "graphs/predicted.yaml"),
             note="nodes from the learned RGB-D segmenter in training and evaluation"),
+        Row("fc_graph_on_predicted", "FC-Graph, evaluated on predicted graphs",
+            evaluated_from="fc_graph",
+            note="FC-Graph's checkpoints (ground-truth graphs) run on the segmenter's graphs"),
+        Row("sir_l1_on_predicted", "SIR (L1), evaluated on predicted graphs",
+            evaluated_from="sir_l1",
+            note="SIR (L1)'s checkpoints (ground-truth graphs) run on the segmenter's graphs"),
         Row("sir_shared", "SIR shared encoder", ("variants/sir_l1.yaml",),
             ("--model.init_args.graph.shared", "true"),
             note="one GNN for both views (conf/sir.yaml's setting)"),
     )
 }  # fmt: skip
+
+#: The config whose scene-graph settings an ``evaluated_from`` row evaluates with: its
+#: ``data.init_args.scene_graph`` keys replace the checkpoint's
+#: (:func:`sir_pyg.pipeline.evaluate.evaluate_checkpoint`'s ``scene_graph``).
+PREDICTED_EVALUATION = "graphs/predicted.yaml"
 
 
 @dataclass(frozen=True)
@@ -139,7 +154,8 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment("fidelity", "Deviations from the paper's setting",
                    ("sir_l1", "sir_proprio", "sir_shared", "sir_bce")),
         Experiment("predicted", "Generated graphs (learned segmenter instead of the "
-                   "simulator's masks)", ("fc_graph", "sir_l1", "fc_graph_predicted",
+                   "simulator's masks)", ("fc_graph", "sir_l1", "fc_graph_on_predicted",
+                                          "sir_l1_on_predicted", "fc_graph_predicted",
                                           "sir_predicted")),
         Experiment("explanations", "Explanations of the kept sub-graph",
                    ("sir_l1", "sir_bce", "topk", "threshold"), distractors=True,

@@ -33,7 +33,8 @@ COMPARISONS: dict[str, tuple[tuple[str, str], ...]] = {
     "features": (("sir_l1", "label_box"), ("sir_l1", "fusion"), ("sir_l1", "points"),
                  ("sir_l1", "pointcloud")),
     "bc_transformer": (("bc_sir", "bc_topk"), ("bc_sir", "bc_image")),
-    "predicted": (("sir_predicted", "sir_l1"), ("fc_graph_predicted", "fc_graph"),
+    "predicted": (("sir_l1_on_predicted", "sir_l1"), ("fc_graph_on_predicted", "fc_graph"),
+                  ("sir_predicted", "sir_l1"), ("fc_graph_predicted", "fc_graph"),
                   ("sir_predicted", "fc_graph_predicted")),
     "fidelity": (("sir_proprio", "sir_l1"), ("sir_shared", "sir_l1"), ("sir_bce", "sir_l1")),
 }  # fmt: skip
@@ -133,7 +134,9 @@ class SuiteResults:
 
 
 def load_results(folder: Path, profile: str) -> SuiteResults:
-    """The per-cell JSON files in ``folder`` (``<row>_seed<k>.json``).
+    """The per-cell JSON files in ``folder`` (``<row>_seed<k>.json``). A cell's episodes on
+    predicted scene graphs (its ``predicted`` entry) become the cells of those rows
+    (:attr:`~benchmarks.suite.profiles.Row.evaluated_from`), same seed.
 
     Raises:
         ValueError: a file that is not a cell of ``profile`` or of a known row (named).
@@ -147,7 +150,18 @@ def load_results(folder: Path, profile: str) -> SuiteResults:
             raise ValueError(f"{path}: a cell of profile {data.get('profile')!r}, not {profile!r}")
         if data["row"] not in ROWS:
             raise ValueError(f"{path}: unknown row {data['row']!r}; rows: {sorted(ROWS)}")
-        cells[(str(data["row"]), int(data["seed"]))] = data
+        seed = int(data["seed"])
+        cells[(str(data["row"]), seed)] = data
+        for row, episodes in (data.get("predicted") or {}).items():
+            if ROWS.get(row) is None or ROWS[row].evaluated_from != data["row"]:
+                raise ValueError(
+                    f"{path}: 'predicted' holds row {row!r}, which does not evaluate "
+                    f"{data['row']!r}'s checkpoints"
+                )
+            cells[(row, seed)] = {
+                **data, "row": row, "label": ROWS[row].label, "episodes": episodes,
+                "predicted": {}, "explanations": [], "top_nodes": {}, "wall_s": {},
+            }  # fmt: skip
     return SuiteResults(cells)
 
 

@@ -37,6 +37,7 @@ from benchmarks.suite.cells import (
 )
 from benchmarks.suite.profiles import (
     EXPERIMENTS,
+    PREDICTED_EVALUATION,
     ROWS,
     Profile,
     distractor_count,
@@ -59,6 +60,8 @@ __all__ = [
 #: The profile's demo file, relative to its run directory.
 DATA_FILE = "data/suite.hdf5"
 ROLLOUTS = "rollouts.jsonl"
+#: Rollouts of a cell's checkpoint on the segmenter's scene graphs (rows ``evaluated_from``).
+PREDICTED_ROLLOUTS = "rollouts_predicted.jsonl"
 BASE_CONFIGS = ("conf/sir.yaml", "conf/suite/base.yaml")
 
 
@@ -93,11 +96,27 @@ def _distractor_rows(profile: Profile) -> set[str]:
     }
 
 
+def _evaluated_rows(profile: Profile) -> dict[str, list[str]]:
+    """Trained row → the rows that evaluate its checkpoints with other scene graphs, over
+    the profile's experiments (like :func:`_distractor_rows`, independent of ``--only``)."""
+    out: dict[str, list[str]] = {}
+    for e in profile.experiments:
+        for r in profile.experiment_rows(e):
+            base = ROWS[r].evaluated_from
+            if base is not None and r not in out.get(base, []):
+                out.setdefault(base, []).append(r)
+    return out
+
+
 def plan_cells(profile: Profile, experiments: Sequence[str], root: Path) -> list[Cell]:
     """The cells of ``experiments`` in ``profile``: one per (row, training seed), each row
-    once however many experiments share it, in experiment order."""
-    rows = list(dict.fromkeys(r for e in experiments for r in profile.experiment_rows(e)))
+    once however many experiments share it, in experiment order. A row that only
+    evaluates another's checkpoints (``evaluated_from``) has no cells: that row's cells run
+    its episodes, and the row it evaluates is planned with it."""
+    wanted = [r for e in experiments for r in profile.experiment_rows(e)]
+    rows = list(dict.fromkeys(ROWS[r].evaluated_from or r for r in wanted))
     with_distractors = _distractor_rows(profile)
+    evaluated = _evaluated_rows(profile)
     eval_seeds = tuple(range(profile.episodes))
     cells = []
     for row in rows:
@@ -107,6 +126,9 @@ def plan_cells(profile: Profile, experiments: Sequence[str], root: Path) -> list
                 count = distractor_count(s)
                 plan[count] = (*plan.get(count, ()), s)
         configs = [*BASE_CONFIGS, *(f"conf/{c}" for c in ROWS[row].configs)]
+        predicted = {r: eval_seeds for r in evaluated.get(row, [])}
+        if predicted:
+            configs.append(f"conf/{PREDICTED_EVALUATION}")
         for seed in profile.seeds:
             spec = CellSpec(
                 profile=profile.name,
@@ -119,6 +141,7 @@ def plan_cells(profile: Profile, experiments: Sequence[str], root: Path) -> list
                 distractor_seeds=plan,
                 eval_workers=profile.eval_workers,
                 timeout=profile.cell_timeout,
+                predicted=predicted,
             )
             cells.append(Cell(root, spec))
     return cells
@@ -209,6 +232,42 @@ def _working_directory(path: Path) -> Iterator[None]:
         os.chdir(before)
 
 
+def predicted_scene_graph() -> dict[str, Any]:
+    """The scene-graph settings of :data:`PREDICTED_EVALUATION` (its
+    ``data.init_args.scene_graph``).
+
+    Raises:
+        ValueError: the file has no such settings.
+    """
+    import yaml
+
+    path = REPO / "conf" / PREDICTED_EVALUATION
+    doc = yaml.safe_load(path.read_text()) or {}
+    settings = doc.get("data", {}).get("init_args", {}).get("scene_graph")
+    if not isinstance(settings, dict) or "segmenter" not in settings:
+        raise ValueError(f"{path}: no data.init_args.scene_graph.segmenter")
+    return settings
+
+
+def _ensure_segmenter(cell: Cell) -> None:
+    """Train the segmenter of :data:`PREDICTED_EVALUATION` on the profile's demos unless it
+    exists (the pretrain stage, as a row trained on predicted graphs would)."""
+    if (cell.root / predicted_scene_graph()["segmenter"]).is_file():
+        return
+    args = [a if not a.startswith("conf/") else str(REPO / a) for a in cell.spec.fit_args]
+    args += ["-c", str(REPO / "conf" / PREDICTED_EVALUATION)]
+    with open(cell.path("fit.log"), "ab") as log:
+        proc = subprocess.run(
+            [sys.executable, "-m", "sir_pyg.pipeline", "pretrain", *args],
+            cwd=cell.root, env=_child_env(), stdout=log, stderr=subprocess.STDOUT, check=False,
+        )  # fmt: skip
+    if proc.returncode != 0:
+        tail = cell.path("fit.log").read_text(errors="replace").strip().splitlines()[-15:]
+        raise RuntimeError(
+            f"training the segmenter exited with {proc.returncode}:\n" + "\n".join(tail)
+        )
+
+
 def _evaluate(cell: Cell) -> None:
     from sir_pyg.pipeline.evaluate import evaluate_checkpoint
 
@@ -231,6 +290,37 @@ def _evaluate(cell: Cell) -> None:
                 train_seed=spec.seed,
                 progress=False,
             )
+        if spec.predicted:
+            _ensure_segmenter(cell)
+        for row, seeds in sorted(spec.predicted.items()):
+            evaluate_checkpoint(
+                ckpt,
+                cell.path(PREDICTED_ROLLOUTS),
+                tasks=list(spec.tasks),
+                episodes=len(seeds),
+                seeds=list(seeds),
+                workers=spec.eval_workers,
+                model=row,
+                train_seed=spec.seed,
+                progress=False,
+                scene_graph=predicted_scene_graph(),
+            )
+
+
+def _episodes(records: Sequence[Any]) -> list[dict[str, Any]]:
+    """Every episode's outcome, sorted (the statistics pair rows by episode)."""
+    return [
+        {
+            "task": r.task,
+            "family": r.family,
+            "eval_seed": r.seed,
+            "distractors": r.distractors,
+            "success": bool(r.success),
+            "failure": r.failure,
+            "steps": r.steps,
+        }
+        for r in sorted(records, key=lambda r: (r.task, r.distractors, r.seed))
+    ]
 
 
 def cell_metrics(cell: Cell, wall: dict[str, float]) -> dict[str, Any]:
@@ -245,18 +335,19 @@ def cell_metrics(cell: Cell, wall: dict[str, float]) -> dict[str, Any]:
         raise RuntimeError(
             f"{cell.path(ROLLOUTS)} holds {len(records)} episodes, the plan {expected}"
         )
-    episodes = [
-        {
-            "task": r.task,
-            "family": r.family,
-            "eval_seed": r.seed,
-            "distractors": r.distractors,
-            "success": bool(r.success),
-            "failure": r.failure,
-            "steps": r.steps,
-        }
-        for r in sorted(records, key=lambda r: (r.task, r.distractors, r.seed))
-    ]
+    predicted: dict[str, list[dict[str, Any]]] = {}
+    if cell.spec.predicted:
+        by_row: dict[str, list[Any]] = {}
+        for r in load_records(cell.path(PREDICTED_ROLLOUTS)):
+            by_row.setdefault(r.model, []).append(r)
+        for row, seeds in cell.spec.predicted.items():
+            got, want = len(by_row.get(row, [])), len(seeds) * len(cell.spec.tasks)
+            if got != want:
+                raise RuntimeError(
+                    f"{cell.path(PREDICTED_ROLLOUTS)} holds {got} episodes of {row}, the "
+                    f"plan {want}"
+                )
+            predicted[row] = _episodes(by_row[row])
     top = top_nodes_by_task(records)
     return {
         "profile": cell.spec.profile,
@@ -267,7 +358,8 @@ def cell_metrics(cell: Cell, wall: dict[str, float]) -> dict[str, Any]:
         "commit": _commit(),
         "machine": _machine(),
         "wall_s": wall,
-        "episodes": episodes,
+        "episodes": _episodes(records),
+        "predicted": predicted,
         "explanations": [m.to_dict() for m in explanation_metrics(records)],
         "top_nodes": {task: views for (_, task), views in top.items()},
     }

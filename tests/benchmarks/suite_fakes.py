@@ -12,7 +12,7 @@ from benchmarks.suite.profiles import ROWS
 
 def fake_metrics(spec: CellSpec, rate: float = 0.5, drop: float = 0.0) -> dict[str, Any]:
     """Metrics with every planned episode; success is a fixed pattern of ``rate`` (lower by
-    ``drop`` with distractors)."""
+    ``drop`` with distractors, by 0.25 on predicted graphs)."""
     episodes = []
     for count, seeds in sorted(spec.distractor_seeds.items()):
         for task in spec.tasks:
@@ -29,7 +29,17 @@ def fake_metrics(spec: CellSpec, rate: float = 0.5, drop: float = 0.0) -> dict[s
                         "steps": 10,
                     }
                 )
+    predicted = {
+        row: [
+            {**e, "success": ((e["eval_seed"] * 7 + len(e["task"]) + spec.seed) % 100)
+             < 100 * (rate - 0.25)}
+            for e in episodes
+            if e["distractors"] == 0
+        ]
+        for row in spec.predicted
+    }  # fmt: skip
     return {
+        "predicted": predicted,
         "profile": spec.profile,
         "row": spec.row,
         "label": ROWS[spec.row].label,

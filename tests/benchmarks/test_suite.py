@@ -92,6 +92,59 @@ def test_a_row_is_one_cell_per_seed_whatever_selects_it(tmp_path: Path) -> None:
     assert "--trainer.default_root_dir cells/image/seed0" in args
 
 
+def test_rows_evaluated_on_predicted_graphs_run_in_the_cells_they_evaluate(
+    tmp_path: Path,
+) -> None:
+    everything = runner.plan_cells(QUICK, list(QUICK.experiments), tmp_path)
+    predicted = runner.plan_cells(QUICK, ["predicted"], tmp_path)
+    # no cells of their own: the trained rows' cells evaluate for them, whatever --only says
+    assert {c.spec.row for c in predicted} == {
+        "fc_graph", "sir_l1", "fc_graph_predicted", "sir_predicted"
+    }  # fmt: skip
+    by_name = {c.name: c.spec for c in everything}
+    for cell in predicted:
+        assert by_name[cell.name].fingerprint() == cell.spec.fingerprint()
+    sir = by_name["sir_l1/seed0"]
+    assert sir.predicted == {"sir_l1_on_predicted": tuple(range(QUICK.episodes))}
+    assert "conf/graphs/predicted.yaml" in sir.configs
+    # a cell without such rows keeps the spec it had before the field existed
+    bce = by_name["sir_bce/seed0"]
+    assert not bce.predicted and "predicted" not in bce.to_dict()
+    assert "conf/graphs/predicted.yaml" not in bce.configs
+    assert CellSpec.from_dict(sir.to_dict()) == sir
+    settings = runner.predicted_scene_graph()
+    assert settings["segmenter"].endswith(".pt") and 0 < settings["min_confidence"] < 1
+
+
+def test_report_pairs_predicted_graph_episodes_with_the_ground_truth_ones(
+    tmp_path: Path,
+) -> None:
+    res = tmp_path / "res"
+    res.mkdir()
+    for cell in runner.plan_cells(QUICK, ["predicted"], tmp_path / "root"):
+        m = fake_metrics(cell.spec, rate=0.75)
+        (res / f"{cell.spec.row}_seed{cell.spec.seed}.json").write_text(json.dumps(m))
+    results = report.load_results(res, "quick")
+    assert results.seeds("sir_l1_on_predicted") == [0, 1]
+    gt, pred = results.rate("sir_l1"), results.rate("sir_l1_on_predicted")
+    assert gt is not None and pred is not None
+    assert pred[0].n == gt[0].n and pred[0].estimate < gt[0].estimate
+    diff = results.compare("sir_l1_on_predicted", "sir_l1")
+    assert diff is not None and diff.interval.estimate < 0
+    text = report.render_markdown(QUICK, ["predicted"], results)
+    assert "SIR (L1), evaluated on predicted graphs − SIR (L1, paper)" in text
+    # a cell naming a row that does not evaluate it is refused, naming the file
+    m = json.loads((res / "sir_l1_seed0.json").read_text())
+    m["predicted"] = {"fc_graph_on_predicted": m["predicted"]["sir_l1_on_predicted"]}
+    (res / "sir_l1_seed0.json").write_text(json.dumps(m))
+    with pytest.raises(
+        ValueError,
+        match=r"sir_l1_seed0\.json: 'predicted' holds row "
+        r"'fc_graph_on_predicted', which does not evaluate 'sir_l1'",
+    ):
+        report.load_results(res, "quick")
+
+
 def _cell(tmp_path: Path, row: str = "sir_l1", seed: int = 0) -> Cell:
     (cell,) = [
         c for c in runner.plan_cells(SMOKE, ["main"], tmp_path) if c.name == f"{row}/seed{seed}"
@@ -288,9 +341,9 @@ def test_command_line_errors_are_one_line(capsys: pytest.CaptureFixture[str]) ->
 def test_rows_select_cells_in_the_order_given(tmp_path: Path) -> None:
     cells = runner.plan_cells(QUICK, ["main", "sparsification"], tmp_path)
     chosen = runner.select_rows(cells, ["topk", "sir_bce", "topk"])
-    assert [(c.spec.row, c.spec.seed) for c in chosen] == [
-        ("topk", s) for s in QUICK.seeds
-    ] + [("sir_bce", s) for s in QUICK.seeds]
+    assert [(c.spec.row, c.spec.seed) for c in chosen] == [("topk", s) for s in QUICK.seeds] + [
+        ("sir_bce", s) for s in QUICK.seeds
+    ]
     # the same cells (same directories and plans) as the full plan's
     full = {c.name: c.spec.fingerprint() for c in cells}
     assert all(full[c.name] == c.spec.fingerprint() for c in chosen)
