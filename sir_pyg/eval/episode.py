@@ -38,6 +38,7 @@ from sir_pyg.constants import (
     REC_INSTRUCTION,
     REC_MODEL,
     REC_PLAN_FRAME,
+    REC_PLAN_GRAD_CAM,
     REC_PLAN_STEP,
     REC_PLAN_VIEWS,
     REC_PLANS,
@@ -364,6 +365,11 @@ def run_episode(
                     REC_PLAN_STEP: steps,
                     REC_PLAN_VIEWS: {str(v): sub.to_json() for v, sub in views.items()},
                 }
+                # Optional per-plan attributions (PolicyAgent(grad_cam=True)); other agents
+                # have no such attribute, so the RolloutAgent protocol is unchanged.
+                grad_cam = getattr(agent, "last_grad_cam", None)
+                if grad_cam is not None:
+                    plan[REC_PLAN_GRAD_CAM] = {str(cam): dict(x) for cam, x in grad_cam.items()}
                 if cfg.save_frames and cfg.out_dir is not None:
                     plan[REC_PLAN_FRAME] = _save_frame(cfg, record[REC_EPISODE_ID], steps, obs)
                 record[REC_PLANS].append(plan)

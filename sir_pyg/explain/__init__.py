@@ -12,10 +12,12 @@ from sir_pyg.explain.graphs import (
     task_explanation,
 )
 from sir_pyg.explain.metrics import (
+    GradCamMetrics,
     TaskMetrics,
     distractor_entry,
     explanation_consistency,
     explanation_metrics,
+    grad_cam_metrics,
     instructed_drop,
     kept_fraction_per_seed,
     most_relevant_nodes,
@@ -36,6 +38,7 @@ from sir_pyg.explain.plots import (
 )
 from sir_pyg.explain.records import (
     EpisodeRecord,
+    GradCamView,
     PlanStep,
     RecordError,
     ViewGraph,
@@ -56,6 +59,8 @@ from sir_pyg.explain.tables import (
 __all__ = [
     "EpisodeRecord",
     "ExplanationGraph",
+    "GradCamMetrics",
+    "GradCamView",
     "PlanStep",
     "RecordError",
     "SuccessCell",
@@ -72,6 +77,7 @@ __all__ = [
     "explanation_graph",
     "explanation_metrics",
     "figure_to_png",
+    "grad_cam_metrics",
     "instructed_drop",
     "iter_scene_graphs",
     "kept_fraction_per_seed",

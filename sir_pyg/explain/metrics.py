@@ -20,6 +20,9 @@
   relevant names present in that graph, how often an instructed object (relevant minus
   ``robot``/``gripper``) is in the scene graph but dropped from the sub-graph, and how often a
   distractor enters the sub-graph when one is in the scene graph.
+* the image baselines' counterpart (:func:`grad_cam_metrics`): the share of each Grad-CAM
+  map's mass on the instruction-relevant objects' pixels, beside those pixels' area (the
+  share of a uniform map), from the plans' recorded ``grad_cam`` summaries.
 """
 
 from __future__ import annotations
@@ -38,10 +41,12 @@ from sir_pyg.explain.records import EpisodeRecord, ViewGraph, iter_scene_graphs
 __all__ = [
     "CONSISTENCY_HIGH",
     "CONSISTENCY_LOW",
+    "GradCamMetrics",
     "TaskMetrics",
     "distractor_entry",
     "explanation_consistency",
     "explanation_metrics",
+    "grad_cam_metrics",
     "instructed_drop",
     "kept_fraction_per_seed",
     "most_relevant_nodes",
@@ -361,6 +366,94 @@ def explanation_metrics(records: Iterable[EpisodeRecord]) -> list[TaskMetrics]:
                 distractor_graphs=with_d,
                 consistency_mean=float(np.mean(cons)) if cons else None,
                 consistency_std=float(np.std(cons)) if cons else None,
+            )
+        )
+    return out
+
+
+@dataclass(frozen=True)
+class GradCamMetrics:
+    """Grad-CAM relevant-mass metrics of one model on one task at one distractor count.
+
+    A map is one camera's Grad-CAM at one plan step; its share is the fraction of its mass
+    on the instruction-relevant objects' pixels (undefined for a map that is zero
+    everywhere). Means are ``None`` where no map has a defined share.
+
+    Attributes:
+        model: model name.
+        task: task name.
+        family: task family.
+        distractors: distractor count.
+        episodes: episodes with Grad-CAM summaries.
+        plan_steps: plan steps with Grad-CAM summaries.
+        maps: maps counted (plan steps × cameras).
+        zero_maps: maps that are zero everywhere (share undefined, left out of the means).
+        share: mean relevant-mass share over the other maps.
+        share_std: its population standard deviation.
+        relevant_area: mean area fraction of the relevant pixels over the same maps, the
+            mean share of uniform maps (chance).
+    """
+
+    model: str
+    task: str
+    family: str
+    distractors: int
+    episodes: int
+    plan_steps: int
+    maps: int
+    zero_maps: int
+    share: float | None
+    share_std: float | None
+    relevant_area: float | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON-friendly)."""
+        return asdict(self)
+
+
+def grad_cam_metrics(records: Iterable[EpisodeRecord]) -> list[GradCamMetrics]:
+    """Grad-CAM metrics per (model, task, distractor count), grouped like
+    :func:`explanation_metrics` so that they sit beside its sub-graph precision.
+
+    Args:
+        records: episode records; plan steps without Grad-CAM summaries are left out, and
+            episodes without any.
+
+    Returns:
+        One :class:`GradCamMetrics` per group, sorted by model, family, task, distractors.
+    """
+    groups: dict[tuple[str, str, str, int], list[EpisodeRecord]] = defaultdict(list)
+    for r in records:
+        if any(p.grad_cam is not None for p in r.plans):
+            groups[(r.model, r.family, r.task, r.distractors)].append(r)
+    out = []
+    for (model, family, task, dist), recs in sorted(groups.items()):
+        steps = maps = 0
+        shares: list[float] = []
+        areas: list[float] = []
+        for r in recs:
+            for plan in r.plans:
+                if plan.grad_cam is None:
+                    continue
+                steps += 1
+                for view in plan.grad_cam.values():
+                    maps += 1
+                    if view.share is not None:
+                        shares.append(view.share)
+                        areas.append(view.relevant_area)
+        out.append(
+            GradCamMetrics(
+                model=model,
+                task=task,
+                family=family,
+                distractors=dist,
+                episodes=len(recs),
+                plan_steps=steps,
+                maps=maps,
+                zero_maps=maps - len(shares),
+                share=float(np.mean(shares)) if shares else None,
+                share_std=float(np.std(shares)) if shares else None,
+                relevant_area=float(np.mean(areas)) if areas else None,
             )
         )
     return out

@@ -14,7 +14,10 @@ One JSON object per line describes one evaluation episode (keys in
 
 ``views`` is empty for policies without scene graphs (image baselines). Node names must be
 unique within one view graph (a node is identified by its instance name). ``frame`` is a
-path relative to the JSONL file's directory.
+path relative to the JSONL file's directory. Image baselines evaluated with Grad-CAM
+(``PolicyAgent(grad_cam=True)``) add to each plan
+``"grad_cam": {camera: {"share": float in [0, 1] or null, "relevant_area": float in
+[0, 1]}}`` (:class:`GradCamView`).
 
 What a valid file is, is decided in one place, :func:`scan_jsonl`, which both
 :func:`load_records` (``sir-explain``) and the rollout runner (:mod:`sir_pyg.eval.runner`:
@@ -43,6 +46,7 @@ from sir_pyg import constants as c
 __all__ = [
     "EpisodeKey",
     "EpisodeRecord",
+    "GradCamView",
     "JsonlLine",
     "JsonlScan",
     "PlanStep",
@@ -90,6 +94,22 @@ class ViewGraph:
 
 
 @dataclass(frozen=True)
+class GradCamView:
+    """One camera's Grad-CAM summary at one replanning step (image baselines;
+    :func:`sir_pyg.policies.grad_cam.relevant_mass`).
+
+    Attributes:
+        share: fraction of the Grad-CAM map's mass on the instruction-relevant objects'
+            pixels, in [0, 1]; ``None`` where the map was zero everywhere (undefined).
+        relevant_area: fraction of the image those pixels cover, in [0, 1] (the share a
+            uniform map gets).
+    """
+
+    share: float | None
+    relevant_area: float
+
+
+@dataclass(frozen=True)
 class PlanStep:
     """One replanning step.
 
@@ -98,12 +118,14 @@ class PlanStep:
         views: view name → :class:`ViewGraph` (empty for policies without graphs).
         frame: the ``frame`` value as recorded (relative path) or ``None``.
         frame_path: ``frame`` resolved against the JSONL file's directory, or ``None``.
+        grad_cam: camera → :class:`GradCamView`, or ``None`` where not recorded.
     """
 
     step: int
     views: Mapping[str, ViewGraph]
     frame: str | None = None
     frame_path: Path | None = None
+    grad_cam: Mapping[str, GradCamView] | None = None
 
 
 @dataclass(frozen=True)
@@ -159,6 +181,14 @@ class EpisodeRecord:
             }
             if p.frame is not None:
                 plan[c.REC_PLAN_FRAME] = p.frame
+            if p.grad_cam is not None:
+                plan[c.REC_PLAN_GRAD_CAM] = {
+                    cam: {
+                        c.REC_GRAD_CAM_SHARE: g.share,
+                        c.REC_GRAD_CAM_RELEVANT_AREA: g.relevant_area,
+                    }
+                    for cam, g in p.grad_cam.items()
+                }
             plans.append(plan)
         return {
             c.REC_EPISODE_ID: self.episode_id,
@@ -261,6 +291,30 @@ def _parse_view(obj: Any, key: str, where: str) -> ViewGraph:
     return ViewGraph(names=names, kept=tuple(kept), score=score, weight=weight)
 
 
+def _fraction(value: Any, key: str, where: str) -> float:
+    number = _float(value, key, where)
+    if not 0.0 <= number <= 1.0:
+        raise _err(where, key, f"expected a number in [0, 1], got {number}")
+    return number
+
+
+def _parse_grad_cam(obj: Any, key: str, where: str) -> dict[str, GradCamView]:
+    if not isinstance(obj, dict):
+        raise _err(where, key, f"expected an object (camera -> summary), got {_type_name(obj)}")
+    out: dict[str, GradCamView] = {}
+    for cam, summary in sorted(obj.items()):
+        k = f"{key}.{cam}"
+        if not isinstance(summary, dict):
+            raise _err(where, k, f"expected an object, got {_type_name(summary)}")
+        share = _get(summary, c.REC_GRAD_CAM_SHARE, where, k + ".")
+        area = _get(summary, c.REC_GRAD_CAM_RELEVANT_AREA, where, k + ".")
+        out[str(cam)] = GradCamView(
+            share=None if share is None else _fraction(share, f"{k}.{c.REC_GRAD_CAM_SHARE}", where),
+            relevant_area=_fraction(area, f"{k}.{c.REC_GRAD_CAM_RELEVANT_AREA}", where),
+        )
+    return out
+
+
 def _parse_plan(obj: Any, key: str, where: str, base_dir: Path | None) -> PlanStep:
     if not isinstance(obj, dict):
         raise _err(where, key, f"expected an object, got {_type_name(obj)}")
@@ -276,7 +330,10 @@ def _parse_plan(obj: Any, key: str, where: str, base_dir: Path | None) -> PlanSt
     if frame is not None:
         frame = _str(frame, f"{key}.frame", where)
         frame_path = (base_dir / frame) if base_dir is not None else Path(frame)
-    return PlanStep(step=step, views=views, frame=frame, frame_path=frame_path)
+    grad_cam = None
+    if obj.get(c.REC_PLAN_GRAD_CAM) is not None:
+        grad_cam = _parse_grad_cam(obj[c.REC_PLAN_GRAD_CAM], f"{key}.{c.REC_PLAN_GRAD_CAM}", where)
+    return PlanStep(step=step, views=views, frame=frame, frame_path=frame_path, grad_cam=grad_cam)
 
 
 def parse_record(

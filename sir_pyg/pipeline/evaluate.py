@@ -25,9 +25,11 @@ def checkpoint_agent_factory(
     seed: int = 0,
     compile: bool = False,
     trust_checkpoint: bool = False,
+    grad_cam: bool = False,
 ) -> AgentFactory:
     """The picklable agent factory of a :class:`~sir_pyg.training.module.PolicyModule`
-    checkpoint (read with ``weights_only=True`` unless ``trust_checkpoint``).
+    checkpoint (read with ``weights_only=True`` unless ``trust_checkpoint``); ``compile``
+    and ``grad_cam`` are :class:`~sir_pyg.policies.agent.PolicyAgent`'s.
 
     Raises:
         FileNotFoundError: no such file.
@@ -36,7 +38,13 @@ def checkpoint_agent_factory(
     ckpt = load_torch_file(checkpoint, what="policy checkpoint", trust=trust_checkpoint)
     if not isinstance(ckpt, dict) or "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
         raise ValueError(f"{checkpoint}: not a PolicyModule checkpoint (no hyper_parameters)")
-    return AgentFactory(ckpt["hyper_parameters"], ckpt["state_dict"], seed=seed, compile=compile)
+    return AgentFactory(
+        ckpt["hyper_parameters"],
+        ckpt["state_dict"],
+        seed=seed,
+        compile=compile,
+        grad_cam=grad_cam,
+    )
 
 
 #: Scene-graph settings an evaluation may replace: they change how nodes are found, not the
@@ -78,6 +86,7 @@ def evaluate_checkpoint(
     progress: bool = True,
     env_factory: EnvFactory | None = None,
     scene_graph: Mapping[str, Any] | None = None,
+    grad_cam: bool = False,
 ) -> RolloutResults:
     """Roll out ``checkpoint`` on ``episodes`` seeded episodes of each task and distractor
     count, appending the records to ``out``.
@@ -105,11 +114,15 @@ def evaluate_checkpoint(
             ground-truth graphs evaluated on predicted ones. Settings that change the
             policy's input sizes (modalities, views, crop encoder) are refused. (default:
             ``None``)
+        grad_cam: record each plan's per-camera Grad-CAM share on the relevant objects
+            (image policies only, needs captum: :class:`~sir_pyg.policies.agent.PolicyAgent`).
+            (default: ``False``)
 
     Raises:
-        ValueError: ``scene_graph`` names an unknown or an input-changing setting.
+        ValueError: ``scene_graph`` names an unknown or an input-changing setting;
+            ``grad_cam`` for a policy without an image encoder.
     """
-    factory = checkpoint_agent_factory(checkpoint, compile=compile)
+    factory = checkpoint_agent_factory(checkpoint, compile=compile, grad_cam=grad_cam)
     name = model or model_name(factory.hparams)
     if scene_graph:
         factory.hparams = {

@@ -19,9 +19,12 @@ from torch_geometric.data import Batch, Data
 from sir_pyg import constants as c
 from sir_pyg.data.observation import Observation
 from sir_pyg.data.scene_graph_config import SceneGraphConfig
+from sir_pyg.data.transforms.extract_instances import ExtractInstances
 from sir_pyg.data.transforms.view_transform import EncodedViewTransform
 from sir_pyg.data.window_dataset import with_sample_fields
 from sir_pyg.policies.base import ObsBatch, ObservationEncoding, ViewSubgraph
+from sir_pyg.policies.grad_cam import grad_cam as compute_grad_cam
+from sir_pyg.policies.grad_cam import image_encoder_of, relevant_mass
 from sir_pyg.policies.policy import Policy
 from sir_pyg.text import TextEncoder, make_text_encoder
 from sir_pyg.text.base import EmbeddingCache
@@ -116,6 +119,20 @@ class PolicyAgent:
             ``policy_threads=1`` row). The setting is process-wide while it lasts: do not
             run other torch work in parallel threads meanwhile. ``None`` leaves the
             threads alone. (default: ``None``)
+        grad_cam: for image policies, also compute each plan's per-camera Grad-CAM
+            summary (:func:`~sir_pyg.policies.grad_cam.grad_cam` on a replay of the plan's
+            sampling from the generator state it started from, then
+            :func:`~sir_pyg.policies.grad_cam.relevant_mass` on the relevant objects'
+            pixels, :meth:`~sir_pyg.data.transforms.ExtractInstances.masks_of` with the
+            settings' ``min_pixels`` and ``opening``), left in :attr:`last_grad_cam`. The
+            replay draws from a copy of the generator, so the executed chunks and the
+            generator's later states are the same as without it. Needs captum; a
+            backward pass through the ResNet per plan. (default: ``False``)
+
+    Attributes:
+        last_grad_cam: the last :meth:`plan`'s Grad-CAM summaries as recorded, camera →
+            ``{"share": float | None, "relevant_area": float}``; ``None`` without
+            ``grad_cam`` (the rollout runner records it in the plan when set).
     """
 
     def __init__(
@@ -126,6 +143,7 @@ class PolicyAgent:
         seed: int = 0,
         compile: bool = False,
         policy_threads: int | None = None,
+        grad_cam: bool = False,
     ) -> None:
         if policy_threads is not None and (
             isinstance(policy_threads, bool)
@@ -136,10 +154,20 @@ class PolicyAgent:
                 f"`policy_threads` must be None or an int >= 1, got {policy_threads!r}"
             )
         self.policy_threads = policy_threads
+        self.grad_cam = bool(grad_cam)
+        self.last_grad_cam: dict[str, dict[str, float | None]] | None = None
+        if self.grad_cam:
+            image_encoder_of(policy)  # a ValueError naming the encoder of other policies
         self.policy = policy.eval()
         self.compiled = policy.compile_for_inference() if compile else False
         self.config = scene_graph
         self.transform = scene_graph.build_transform()
+        # The relevant objects' pixels as the scene-graph nodes cover them (same cleaning).
+        self._relevant_pixels = (
+            ExtractInstances(list(scene_graph.cameras), scene_graph.min_pixels, scene_graph.opening)
+            if self.grad_cam
+            else None
+        )
         if compile:  # the frozen node encoders of the transform, too
             for stage in self.transform.transforms:
                 if isinstance(stage, EncodedViewTransform):
@@ -171,6 +199,7 @@ class PolicyAgent:
         return collate_sample(sample)
 
     def plan(self, obs: Observation) -> tuple[np.ndarray, dict[str, ViewSubgraph]]:
+        self.last_grad_cam = None
         device = next(self.policy.parameters()).device
         batch = self.batch(obs)
         batch = (
@@ -178,6 +207,7 @@ class PolicyAgent:
             if isinstance(batch, dict)
             else batch.to(device)
         )
+        replay = self._replay_generator(device) if self.grad_cam else None
         threads = torch.get_num_threads()
         if self.policy_threads is not None and self.policy_threads != threads:
             torch.set_num_threads(self.policy_threads)
@@ -188,14 +218,44 @@ class PolicyAgent:
         else:
             actions, enc = self.policy.plan(batch, generator=self._generator(device))
         chunk = actions[0, : self.policy.n_action_steps].detach().cpu().numpy().astype(np.float64)
+        if self.grad_cam:
+            self.last_grad_cam = self._grad_cam(obs, batch, replay)
         return chunk, subgraphs(enc)
 
     def _generator(self, device: torch.device) -> Any:
         return self.generator if device.type == "cpu" else None
 
+    def _replay_generator(self, device: torch.device) -> torch.Generator:
+        """A generator in the state the next plan's sampling starts from: a copy of
+        :attr:`generator` on CPU, of the device's default generator on CUDA (what
+        :meth:`_generator` leaves the sampler to draw from)."""
+        replay = torch.Generator(device=device)
+        if device.type == "cpu":
+            replay.set_state(self.generator.get_state())
+        elif device.type == "cuda":
+            replay.set_state(torch.cuda.get_rng_state(device))
+        else:
+            raise ValueError(
+                f"grad_cam replays the plan's sampling on CPU or CUDA; the policy is on {device}"
+            )
+        return replay
+
+    def _grad_cam(
+        self, obs: Observation, batch: ObsBatch, replay: torch.Generator | None
+    ) -> dict[str, dict[str, float | None]]:
+        """Per camera (in token order), the Grad-CAM summary of the plan just made."""
+        assert self._relevant_pixels is not None
+        cameras = list(self.config.cameras)
+        pixels = self._relevant_pixels.masks_of(obs, obs.relevant)
+        masks = torch.from_numpy(np.stack([pixels[cam] for cam in cameras]))
+        maps = compute_grad_cam(self.policy, batch, generator=replay).maps
+        shares = relevant_mass(maps, masks)
+        return {cam: share.to_json() for cam, share in zip(cameras, shares)}
+
     def __repr__(self) -> str:
         return (
             f"{self.__class__.__name__}(views={self.config.views}, text={self.text.name!r}, "
             f"compiled={self.compiled}"
-            + (f", policy_threads={self.policy_threads})" if self.policy_threads else ")")
+            + (f", policy_threads={self.policy_threads}" if self.policy_threads else "")
+            + (", grad_cam=True)" if self.grad_cam else ")")
         )

@@ -137,7 +137,9 @@ class RolloutAgent(Protocol):
 
     ``reset()`` before each episode; ``plan(obs)`` returns the next action chunk
     ``[T, Da]`` float (executed open loop) and the views' sub-graphs (empty for policies
-    without graphs).
+    without graphs). An agent may also set ``last_grad_cam`` (camera → ``{"share",
+    "relevant_area"}``, see :class:`~sir_pyg.policies.agent.PolicyAgent`) during ``plan``;
+    the runner records it with the plan when it is not ``None``.
     """
 
     def reset(self) -> None: ...

@@ -28,6 +28,7 @@ from sir_pyg.policies.settings import (
     Observation,
     PointCloudEncoderSettings,
     resolve_settings,
+    used_settings,
 )
 from sir_pyg.safe_load import load_torch_file
 from sir_pyg.training.schedule import warmup_step_decay
@@ -303,8 +304,9 @@ class PolicyModule(L.LightningModule):
 
 class AgentFactory:
     """Rebuilds a :class:`PolicyModule` from its hyperparameters and weights, and wraps its
-    policy in a :class:`~sir_pyg.policies.agent.PolicyAgent` (picklable); ``compile`` and
-    ``policy_threads`` are the agent's (:class:`~sir_pyg.policies.agent.PolicyAgent`)."""
+    policy in a :class:`~sir_pyg.policies.agent.PolicyAgent` (picklable); ``compile``,
+    ``policy_threads`` and ``grad_cam`` are the agent's
+    (:class:`~sir_pyg.policies.agent.PolicyAgent`)."""
 
     def __init__(
         self,
@@ -313,17 +315,26 @@ class AgentFactory:
         seed: int = 0,
         compile: bool = False,
         policy_threads: int | None = None,
+        grad_cam: bool = False,
     ) -> None:
         if hparams.get("scene_graph") is None:
             raise ValueError(
                 "the model has no `scene_graph` settings (link data.scene_graph to "
                 "model.scene_graph): it cannot turn observations into its inputs"
             )
+        if grad_cam:
+            observation = str(hparams.get("observation", "graph"))
+            if "image" not in used_settings(observation, str(hparams.get("head", "diffusion"))):
+                # Refused here, before rollout workers start and each fails alike.
+                raise ValueError(
+                    f"grad_cam needs an image policy; this model's observation is {observation!r}"
+                )
         self.hparams = hparams
         self.state_dict = state_dict
         self.seed = seed
         self.compile = compile
         self.policy_threads = policy_threads
+        self.grad_cam = grad_cam
 
     def module(self) -> PolicyModule:
         module = PolicyModule(**init_hparams(self.hparams))
@@ -342,6 +353,7 @@ class AgentFactory:
             seed=self.seed,
             compile=getattr(self, "compile", False),  # factories pickled before the options
             policy_threads=getattr(self, "policy_threads", None),
+            grad_cam=getattr(self, "grad_cam", False),
         )
 
 
@@ -412,10 +424,12 @@ def load_agent(
     compile: bool = False,
     policy_threads: int | None = None,
     trust_checkpoint: bool = False,
+    grad_cam: bool = False,
 ) -> RolloutAgent:
     """A rollout agent from a Lightning checkpoint of :class:`PolicyModule` (``compile``
     and ``policy_threads``: :class:`~sir_pyg.policies.agent.PolicyAgent`'s, for
-    deployments: a one-time compilation, then a faster control step).
+    deployments: a one-time compilation, then a faster control step; ``grad_cam``: its
+    per-plan Grad-CAM summaries, image policies only).
 
     The checkpoint is read with ``torch.load(weights_only=True)``: the module saves plain
     hyperparameters, so its own checkpoints need nothing more. A file holding other
@@ -436,4 +450,5 @@ def load_agent(
         seed=seed,
         compile=compile,
         policy_threads=policy_threads,
+        grad_cam=grad_cam,
     )()

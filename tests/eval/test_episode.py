@@ -36,6 +36,7 @@ from sir_pyg.constants import (
     FAILURE_EXCEPTION,
     FAILURE_NAN_ACTION,
     REC_EPISODE_ID,
+    REC_PLAN_GRAD_CAM,
     REC_PLANS,
     REC_WALL_TIME,
 )
@@ -48,6 +49,7 @@ from sir_pyg.envs.protocol import (
 )
 from sir_pyg.eval import episode
 from sir_pyg.eval.runner import RECORD_KEYS, RolloutResults, resolve_horizons, run
+from sir_pyg.explain.records import parse_record
 
 KW: dict[str, Any] = {"progress": False, "model": "fake", "train_seed": 1}
 HORIZON = episode_fakes.TASKS["push_block"].horizon  # 12
@@ -225,6 +227,29 @@ def test_nan_and_wrong_shape_actions_with_any_environment() -> None:
         f"{FAILURE_EXCEPTION}: ValueError: agent.plan returned an action chunk of shape "
         f"(10, 7); expected [T >= 1, {ACTION_DIM}]"
     )
+
+
+class _GradCamAgent(ConstAgent):
+    """:class:`ConstAgent` that leaves a Grad-CAM summary of each plan (its plan count as
+    the share), as ``PolicyAgent(grad_cam=True)`` does."""
+
+    def plan(self, obs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        chunk, views = super().plan(obs)
+        self.last_grad_cam = {"cam": {"share": self.plans / 10, "relevant_area": 0.25}}
+        return chunk, views
+
+
+def test_an_agents_grad_cam_summary_is_recorded_with_its_plan() -> None:
+    (rec,) = run(_GradCamAgent, "push_block", 1, env_factory=FakeEnvFactory(), **KW)
+    plans = rec[REC_PLANS]
+    assert len(plans) == len(expected(0)[2]) == 2
+    assert [p[REC_PLAN_GRAD_CAM] for p in plans] == [
+        {"cam": {"share": share, "relevant_area": 0.25}} for share in (0.1, 0.2)
+    ]
+    parsed = parse_record(json.loads(json.dumps(rec)))
+    assert [p.grad_cam["cam"].share for p in parsed.plans if p.grad_cam] == [0.1, 0.2]
+    (plain,) = run(ConstAgent, "push_block", 1, env_factory=FakeEnvFactory(), **KW)
+    assert all(REC_PLAN_GRAD_CAM not in p for p in plain[REC_PLANS])  # agents without it
 
 
 # --- bad factories ---------------------------------------------------------------------------

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from collections.abc import Iterable
 
 import cv2
 import numpy as np
@@ -157,6 +158,30 @@ class ExtractInstances(BaseTransform):
         """:meth:`forward` of many observations, the per-pixel work batched over all their
         views (one opening, one count and one mask comparison per image size)."""
         return self._extract(samples, "")
+
+    def masks_of(
+        self, data: Observation, names: Iterable[str], where: str = ""
+    ) -> dict[str, np.ndarray]:
+        """Per camera (:attr:`cameras`), the pixels ``[H, W]`` bool of the nodes named
+        ``names``: the union of the cleaned masks :meth:`forward` gives those instances
+        (same opening, same :attr:`min_pixels`), so a pixel is in it exactly when it is in
+        one of those nodes' ``mask``. All ``False`` where none of them is a node; unlike
+        :meth:`forward`, a view without any node is no error.
+
+        Raises:
+            ObservationError: the observation breaks the contract or lacks a camera.
+        """
+        wanted = set(names)
+        jobs, _ = camera_jobs([data], where, self.cameras, self.allow_invalid_depth)
+        found = self._instances_many(
+            [np.asarray(o.cameras[cam].segmentation) for o, cam in jobs],
+            [max(o.id_to_name, default=0) for o, _ in jobs],
+        )
+        out: dict[str, np.ndarray] = {}
+        for (obs, cam), (masks, ids, _) in zip(jobs, found):
+            keep = np.fromiter((obs.id_to_name[i] in wanted for i in ids.tolist()), bool, len(ids))
+            out[cam] = masks[keep].any(axis=0) if keep.any() else np.zeros(masks.shape[1:], bool)
+        return out
 
     def _extract(self, samples: list[Observation], where: str) -> list[Views]:
         prefix = f"{where}: " if where else ""
