@@ -100,6 +100,8 @@ class CellSpec:
             segmenter's scene graphs (no distractors; ``rollouts_predicted.jsonl``): the
             rows whose :attr:`~benchmarks.suite.profiles.Row.evaluated_from` is this
             cell's row. (default: none)
+        grad_cam: the evaluation records Grad-CAM summaries (image rows). (default:
+            ``False``)
     """
 
     profile: str
@@ -113,6 +115,7 @@ class CellSpec:
     eval_workers: int
     timeout: float
     predicted: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    grad_cam: bool = False
 
     @property
     def name(self) -> str:
@@ -128,6 +131,8 @@ class CellSpec:
             d["predicted"] = {k: list(v) for k, v in self.predicted.items()}
         else:  # absent: the specs (and fingerprints) of cells without it stay as they were
             del d["predicted"]
+        if not self.grad_cam:  # likewise
+            del d["grad_cam"]
         return d
 
     @classmethod
@@ -149,6 +154,7 @@ class CellSpec:
                 predicted={
                     str(k): tuple(int(s) for s in v) for k, v in d.get("predicted", {}).items()
                 },
+                grad_cam=bool(d.get("grad_cam", False)),
             )
         except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise ValueError(f"not a cell spec: {type(err).__name__}: {err}") from None

@@ -53,6 +53,9 @@ class Row:
         evaluated_from: for a row that trains nothing: the row whose checkpoints it
             evaluates with other scene-graph settings (:data:`PREDICTED_EVALUATION`), in
             that row's cells. (default: ``None``)
+        grad_cam: record Grad-CAM maps' relevant-mass share at every plan step of its
+            evaluation (image rows; :class:`sir_pyg.policies.agent.PolicyAgent`'s
+            ``grad_cam``), for the explanations experiment. (default: ``False``)
     """
 
     name: str
@@ -62,6 +65,7 @@ class Row:
     kind: str = "graph"
     note: str = ""
     evaluated_from: str | None = None
+    grad_cam: bool = False
 
 
 _BC = "heads/bc_transformer.yaml"
@@ -69,7 +73,7 @@ _BC = "heads/bc_transformer.yaml"
 ROWS: dict[str, Row] = {
     r.name: r
     for r in (
-        Row("image", "Image", ("baselines/image.yaml",), kind="image",
+        Row("image", "Image", ("baselines/image.yaml",), kind="image", grad_cam=True,
             note="ResNet18 per camera, random initialisation (no ImageNet weights offline)"),
         Row("fc_graph", "FC-Graph", ("variants/fc_graph.yaml",),
             note="fully connected graph, every node kept"),

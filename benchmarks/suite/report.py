@@ -249,6 +249,51 @@ def explanation_table(results: SuiteResults, rows: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+def grad_cam_table(results: SuiteResults, rows: Sequence[str], reference: str) -> str:
+    """Per attributed row, setting and seed: the Grad-CAM maps' mean relevant-mass share,
+    its spread over maps and the chance level (relevant area), beside the sub-graph
+    precision of ``reference`` (SIR) on the same setting and seed index; empty without
+    Grad-CAM results."""
+    lines = [
+        "| model | distractors | seed | maps | relevant-mass share | share std | chance "
+        f"(relevant area) | {ROWS[reference].label} sub-graph precision |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    ref_seeds = results.seeds(reference)
+    for row in rows:
+        for setting in (0, "3-9"):
+            for i, seed in enumerate(results.seeds(row)):
+                ms = [
+                    m
+                    for m in results.cells[(row, seed)].get("grad_cam", [])
+                    if _setting(int(m["distractors"])) == setting
+                ]
+                if not ms:
+                    continue
+                weights = [int(m["maps"]) - int(m["zero_maps"]) for m in ms]
+                share = _mean([m["share"] for m in ms], weights)
+                std = _mean([m["share_std"] for m in ms], weights)
+                area = _mean([m["relevant_area"] for m in ms], weights)
+                precision = None
+                if i < len(ref_seeds):
+                    ref = [
+                        m
+                        for m in results.cells[(reference, ref_seeds[i])].get("explanations", [])
+                        if _setting(int(m["distractors"])) == setting
+                    ]
+                    precision = _mean(
+                        [m["precision"] for m in ref], [int(m["scene_graphs"]) for m in ref]
+                    )
+                text = ["–" if v is None else f"{v:.2f}" for v in (share, std, area, precision)]
+                maps = sum(int(m["maps"]) for m in ms)
+                lines.append(
+                    f"| {ROWS[row].label} | {setting} | {seed} | {maps} | "
+                    + " | ".join(text)
+                    + " |"
+                )
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
 def top_nodes_table(results: SuiteResults, row: str) -> str:
     seeds = results.seeds(row)
     if not seeds:
@@ -309,6 +354,13 @@ def render_markdown(profile: Profile, experiments: Sequence[str], results: Suite
             continue
         if name == "explanations":
             out += [explanation_table(results, rows), ""]
+            attributed = [r for r in ROWS if ROWS[r].grad_cam and results.seeds(r)]
+            cams = grad_cam_table(results, attributed, rows[0])
+            if cams:
+                out += ["Pixel attributions (Grad-CAM on the last ResNet stage, target: the "
+                        "executed action chunk projected on itself) against the kept "
+                        "sub-graph; relevant = the instruction's objects, robot and gripper:",
+                        "", cams, ""]  # fmt: skip
             for row in rows[:1]:
                 table = top_nodes_table(results, row)
                 if table:

@@ -142,6 +142,7 @@ def plan_cells(profile: Profile, experiments: Sequence[str], root: Path) -> list
                 eval_workers=profile.eval_workers,
                 timeout=profile.cell_timeout,
                 predicted=predicted,
+                grad_cam=ROWS[row].grad_cam,
             )
             cells.append(Cell(root, spec))
     return cells
@@ -289,6 +290,7 @@ def _evaluate(cell: Cell) -> None:
                 model=spec.row,
                 train_seed=spec.seed,
                 progress=False,
+                grad_cam=spec.grad_cam,
             )
         if spec.predicted:
             _ensure_segmenter(cell)
@@ -326,7 +328,7 @@ def _episodes(records: Sequence[Any]) -> list[dict[str, Any]]:
 def cell_metrics(cell: Cell, wall: dict[str, float]) -> dict[str, Any]:
     """The cell's results from its rollouts: every episode's outcome (the statistics pair
     rows by episode) and the explanation metrics of the recorded sub-graphs."""
-    from sir_pyg.explain.metrics import explanation_metrics, top_nodes_by_task
+    from sir_pyg.explain.metrics import explanation_metrics, grad_cam_metrics, top_nodes_by_task
     from sir_pyg.explain.records import load_records
 
     records = load_records(cell.path(ROLLOUTS))
@@ -361,6 +363,7 @@ def cell_metrics(cell: Cell, wall: dict[str, float]) -> dict[str, Any]:
         "episodes": _episodes(records),
         "predicted": predicted,
         "explanations": [m.to_dict() for m in explanation_metrics(records)],
+        "grad_cam": [m.to_dict() for m in grad_cam_metrics(records)] if cell.spec.grad_cam else [],
         "top_nodes": {task: views for (_, task), views in top.items()},
     }
 

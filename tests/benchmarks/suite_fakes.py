@@ -38,7 +38,21 @@ def fake_metrics(spec: CellSpec, rate: float = 0.5, drop: float = 0.0) -> dict[s
         ]
         for row in spec.predicted
     }  # fmt: skip
+    settings = sorted({(e["task"], e["family"], e["distractors"]) for e in episodes})
+    grad_cam = [
+        {"model": spec.row, "task": t, "family": f, "distractors": d, "episodes": 1,
+         "plan_steps": 5, "maps": 10, "zero_maps": 1, "share": 0.4, "share_std": 0.2,
+         "relevant_area": 0.3}
+        for t, f, d in settings
+    ] if spec.grad_cam else []  # fmt: skip
+    explanations = [
+        {"model": spec.row, "task": t, "family": f, "distractors": d, "scene_graphs": 10,
+         "kept_fraction": 0.3, "consistency_mean": 0.9, "precision": 0.8, "recall": 0.9,
+         "distractor_entry_rate": 0.0, "instructed_drop_rate": 0.1}
+        for t, f, d in settings
+    ] if ROWS[spec.row].kind == "graph" else []  # fmt: skip
     return {
+        "grad_cam": grad_cam,
         "predicted": predicted,
         "profile": spec.profile,
         "row": spec.row,
@@ -49,7 +63,7 @@ def fake_metrics(spec: CellSpec, rate: float = 0.5, drop: float = 0.0) -> dict[s
         "machine": "test",
         "wall_s": {"fit": 1.0, "evaluate": 1.0},
         "episodes": episodes,
-        "explanations": [],
+        "explanations": explanations,
         "top_nodes": {},
     }
 

@@ -116,6 +116,27 @@ def test_rows_evaluated_on_predicted_graphs_run_in_the_cells_they_evaluate(
     assert settings["segmenter"].endswith(".pt") and 0 < settings["min_confidence"] < 1
 
 
+def test_image_rows_record_grad_cam_and_the_report_sets_it_beside_sir(tmp_path: Path) -> None:
+    cells = {c.name: c.spec for c in runner.plan_cells(QUICK, list(QUICK.experiments), tmp_path)}
+    assert cells["image/seed0"].grad_cam and not cells["sir_l1/seed0"].grad_cam
+    assert "grad_cam" not in cells["sir_l1/seed0"].to_dict()  # older specs stay valid
+    assert CellSpec.from_dict(cells["image/seed0"].to_dict()) == cells["image/seed0"]
+    res = tmp_path / "res"
+    res.mkdir()
+    for cell in runner.plan_cells(QUICK, ["explanations", "distractors"], tmp_path / "root"):
+        m = fake_metrics(cell.spec)
+        (res / f"{cell.spec.row}_seed{cell.spec.seed}.json").write_text(json.dumps(m))
+    results = report.load_results(res, "quick")
+    table = report.grad_cam_table(results, ["image"], "sir_l1")
+    lines = table.splitlines()
+    # a line per (setting, seed): 2 x 2; 12 tasks x 10 maps each, 1 zero map per task
+    assert len(lines) == 2 + 4
+    assert lines[2] == "| Image | 0 | 0 | 120 | 0.40 | 0.20 | 0.30 | 0.80 |"
+    text = report.render_markdown(QUICK, ["explanations"], results)
+    assert "Pixel attributions (Grad-CAM" in text and lines[2] in text
+    assert report.grad_cam_table(results, ["sir_l1"], "sir_l1") == ""  # none recorded
+
+
 def test_report_pairs_predicted_graph_episodes_with_the_ground_truth_ones(
     tmp_path: Path,
 ) -> None:
