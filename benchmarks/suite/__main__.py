@@ -126,9 +126,9 @@ def _dispatch(args: argparse.Namespace) -> int:
         states = runner.run_cells(cells, results, launcher, progress=not args.no_progress)
         print(status_table(cells))
         if not args.no_report:
-            _report(profile, experiments, results, None, None)
+            _report(profile, experiments, results, None, None, root)
         return 0 if all(s == "done" for s in states.values()) else 1
-    _report(profile, experiments, results, args.doc, args.figures)
+    _report(profile, experiments, results, args.doc, args.figures, root)
     return 0
 
 
@@ -138,6 +138,7 @@ def _report(
     results: Path,
     doc: str | None,
     figures: str | None,
+    root: Path | None = None,
 ) -> None:
     from benchmarks.suite import report
 
@@ -147,6 +148,7 @@ def _report(
         results,
         doc=Path(doc) if doc else None,
         figures=Path(figures) if figures else None,
+        root=root,
     )
 
 

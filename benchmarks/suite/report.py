@@ -22,7 +22,7 @@ from benchmarks.suite.cells import REPO, read_json
 from benchmarks.suite.profiles import EXPERIMENTS, ROWS, Profile
 from sir_pyg.statistics import Interval, PairedDifference, paired_difference, pooled_wilson
 
-__all__ = ["COMPARISONS", "SuiteResults", "load_results", "write_report"]
+__all__ = ["COMPARISONS", "SuiteResults", "explanations_html", "load_results", "write_report"]
 
 #: The paper's comparisons, per experiment: (a, b) is reported as rate(a) − rate(b).
 COMPARISONS: dict[str, tuple[tuple[str, str], ...]] = {
@@ -413,16 +413,49 @@ def success_figure(results: SuiteResults, rows: Sequence[str], title: str, path:
     return True
 
 
+def explanations_html(
+    profile: Profile, root: Path, out_dir: Path, max_timeline_episodes: int = 8
+) -> Path | None:
+    """The explanations experiment as one HTML page (:func:`sir_pyg.explain.build_report`)
+    from the rollouts of its rows' cells under ``root`` (the run directory; rollouts are not
+    kept in git): success tables, explanation metrics, most relevant nodes, figures and a
+    timeline of the first ``max_timeline_episodes`` episodes. ``None`` when no cell of
+    those rows has rollouts.
+    """
+    from benchmarks.suite.runner import ROLLOUTS
+    from sir_pyg.explain.report import build_report
+
+    rows = profile.experiment_rows("explanations")
+    paths = [
+        path
+        for row in rows
+        for seed in profile.seeds
+        if (path := Path(root) / "cells" / row / f"seed{seed}" / ROLLOUTS).is_file()
+    ]
+    if not paths:
+        return None
+    return build_report(
+        paths,
+        out_dir,
+        title=f"Benchmarks suite ({profile.name}): {EXPERIMENTS['explanations'].title}",
+        max_frames_per_episode=0,
+        max_timeline_episodes=max_timeline_episodes,
+    )
+
+
 def write_report(
     profile: Profile,
     experiments: Sequence[str],
     results_dir: Path,
     doc: Path | None = None,
     figures: Path | None = None,
+    root: Path | None = None,
 ) -> Path:
     """Write ``docs/results.md`` and ``docs/figures/`` (for the published results folder,
     ``benchmarks/results/suite/<profile>``; beside any other folder's JSON), or ``doc`` and
-    ``figures``, and ``summary.json`` (the tables' numbers) beside the per-cell JSON.
+    ``figures``, and ``summary.json`` (the tables' numbers) beside the per-cell JSON. With
+    the run directory ``root``, the explanations experiment's HTML page goes to
+    ``<figures>/suite_<profile>_explanations/report.html`` (:func:`explanations_html`).
 
     Returns:
         The markdown file.
@@ -449,6 +482,15 @@ def write_report(
             "\n## Figures\n\n"
             + "\n".join(f"![{EXPERIMENTS[n].title}]({_relative(p, doc.parent)})" for n, p in figs)
             + "\n"
+        )
+    page = None
+    if root is not None and "explanations" in experiments:
+        page = explanations_html(profile, root, figures / f"suite_{profile.name}_explanations")
+    if page is not None:
+        text += (
+            f"\nThe explanations experiment as one page (metrics, most relevant nodes, "
+            f"explanation graphs, sub-graph timelines): [{page.name}]"
+            f"({_relative(page, doc.parent)}).\n"
         )
     doc.parent.mkdir(parents=True, exist_ok=True)
     doc.write_text(text, encoding="utf-8")

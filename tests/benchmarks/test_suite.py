@@ -386,3 +386,30 @@ def test_smoke_profile_end_to_end(tmp_path: Path) -> None:
     assert metrics["explanations"], "SIR's rollouts record its sub-graphs"
     again = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "4 cells: 4 done" in again.stdout
+
+
+def test_the_explanations_page_is_built_from_the_cells_rollouts(tmp_path: Path) -> None:
+    sys.path.insert(0, str(REPO / "tests" / "explain"))
+    from explain_factory import record_dict
+
+    root, res = tmp_path / "root", tmp_path / "res"
+    res.mkdir()
+    assert report.explanations_html(QUICK, root, tmp_path / "page") is None  # nothing run
+    for cell in runner.plan_cells(QUICK, ["explanations", "distractors"], root):
+        m = fake_metrics(cell.spec)
+        (res / f"{cell.spec.row}_seed{cell.spec.seed}.json").write_text(json.dumps(m))
+    rollouts = root / "cells" / "sir_l1" / "seed0" / runner.ROLLOUTS
+    rollouts.parent.mkdir(parents=True)
+    lines = [
+        json.dumps(record_dict(episode_id=f"e{i}", model="sir_l1", seed=i, success=i % 2 == 0))
+        for i in range(3)
+    ]
+    rollouts.write_text("\n".join(lines) + "\n")
+    doc = report.write_report(
+        QUICK, ["explanations", "distractors"], res, doc=tmp_path / "results.md",
+        figures=tmp_path / "fig", root=root,
+    )  # fmt: skip
+    page = tmp_path / "fig" / "suite_quick_explanations" / "report.html"
+    html = page.read_text()
+    assert "sir_l1" in html and "lift_red_cube" in html
+    assert "(fig/suite_quick_explanations/report.html)" in doc.read_text()
