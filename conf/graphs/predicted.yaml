@@ -11,5 +11,7 @@ data:
       segmenter: data/encoders/segmenter.pt
       min_confidence: 0.5  # predicted instances below this mean probability are dropped
 segmenter:
-  every: 5
+  # every 8th step: on the suite's 120 demos (12 instructions) about the ~2,000 views that
+  # 15 epochs fit into the 20-minute budget on 2 cores (docs/benchmarks.md, "Segmenter")
+  every: 8
   epochs: 15
