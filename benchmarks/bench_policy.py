@@ -82,6 +82,9 @@ class Row:
     policy_threads: int | None = None  # PolicyAgent(policy_threads=...); None: the process's
     precision: str | None = None  # scene_graph.encoder_precision; None: the config's
     fused_adamw: bool = True  # PolicyModule.build_optimizer's fused AdamW (False: the loop)
+    # Nodes from the RGB-D segmenter (--segmenter) on frames without their segmentation,
+    # as on a robot (PredictedInstances in place of ExtractInstances).
+    predicted: bool = False
 
 
 ROWS: dict[str, Row] = {
@@ -104,6 +107,11 @@ ROWS: dict[str, Row] = {
         "sir: crop+box, diffusion (default), per-tensor AdamW loop",
         train=True,
         fused_adamw=False,
+    ),
+    "sir+predicted": Row(
+        "sir: crop+box, diffusion (default), predicted graphs (RGB-D segmenter)",
+        latency=True,
+        predicted=True,
     ),
     "label+box": Row("sir: label+box, diffusion", modalities=("label", "box"), latency=True),
     "bc_transformer": Row(
@@ -172,6 +180,7 @@ class Setup:
     crop_encoder: str
     labels: tuple[str, ...]
     proprio_dim: int
+    segmenter: str | None = None
 
 
 def scene_graph_config(setup: Setup, row: Row) -> SceneGraphConfig:
@@ -189,7 +198,26 @@ def scene_graph_config(setup: Setup, row: Row) -> SceneGraphConfig:
         sg["labels"] = setup.labels
     if "crop" not in sg["modalities"]:
         sg["crop_encoder"], sg["crop_dim"] = None, 0
+    if row.predicted:
+        if setup.segmenter is None:
+            raise ImportError("no segmenter checkpoint (--segmenter)")  # recorded as skipped
+        sg["segmenter"] = setup.segmenter
     return SceneGraphConfig(**sg)
+
+
+def without_segmentation(observations: list[Observation]) -> list[Observation]:
+    """The frames as an RGB-D camera gives them: no instance segmentation."""
+    import dataclasses
+
+    return [
+        dataclasses.replace(
+            o,
+            cameras={
+                name: dataclasses.replace(cam, segmentation=None) for name, cam in o.cameras.items()
+            },
+        )
+        for o in observations
+    ]
 
 
 def build_module(setup: Setup, row: Row, sg: SceneGraphConfig) -> PolicyModule:
@@ -258,7 +286,7 @@ def measure_latency(setup: Setup, row: Row, steps: int, warmup: int) -> dict[str
     agent = PolicyAgent(
         module.policy, sg, setup.text, compile=row.compile, policy_threads=row.policy_threads
     )
-    frames = setup.observations
+    frames = without_segmentation(setup.observations) if row.predicted else setup.observations
     start = time.perf_counter()
     agent.plan(frames[0])  # compiles the sampler and graph encoder of a compiled agent
     first_ms = (time.perf_counter() - start) * 1e3
@@ -434,6 +462,7 @@ def _setup(args: argparse.Namespace, tmp: Path) -> Setup:
         crop_encoder=str(crop),
         labels=labels,
         proprio_dim=len(proprio),
+        segmenter=str(args.segmenter) if args.segmenter is not None else None,
     )
 
 
@@ -539,11 +568,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--no-training", action="store_true", help="skip the training rows")
     parser.add_argument("--profile", action="store_true", help="print a torch.profiler table")
     parser.add_argument("--timeout", type=float, default=300.0, help="observation collection")
+    parser.add_argument(
+        "--segmenter",
+        type=Path,
+        default=None,
+        help="a trained segmenter checkpoint for the sir+predicted row (skipped without); "
+        "trained weights matter here: the nodes it finds set the step's work",
+    )
     parser.add_argument("--table-only", action="store_true", help="print the tables of --out")
     args = parser.parse_args(argv)
     for name in ("steps", "frames", "batch"):
         if getattr(args, name) < 1:
             parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.segmenter is not None and not args.segmenter.is_file():
+        parser.error(f"--segmenter {args.segmenter}: no such file")
     if any(t < 1 for t in args.threads):
         parser.error(f"--threads must be >= 1, got {args.threads}")
     return args

@@ -70,3 +70,50 @@ def test_tiny_run_writes_latency_and_training_and_resumes(tmp_path: Path) -> Non
     assert again.returncode == 0, again.stderr[-2000:]
     assert "collected" not in again.stdout
     assert json.loads(out.read_text())["results"] == results
+
+
+@pytest.mark.slow  # a second observation collection and two latency rows: minutes on 2 cores
+def test_predicted_graph_row_times_the_segmenter_on_frames_without_segmentation(
+    tmp_path: Path,
+) -> None:
+    pytest.importorskip("robosuite")
+    import torch
+
+    from sir_pyg.encoders.instance_segmenter import InstanceSegmenter, save_segmenter
+    from sir_pyg.envs.scene import SCENE_OBJECTS
+
+    # A stub that sees the robot everywhere: one node per view (the docs' number comes from
+    # a trained checkpoint; random weights find nothing, and an empty view is an error).
+    labels = ["robot", "gripper", "table", *(o.name for o in SCENE_OBJECTS)]
+    net = InstanceSegmenter(labels, image_size=(128, 128)).eval()
+    with torch.no_grad():
+        for head in (net.net.classifier.low_classifier, net.net.classifier.high_classifier):
+            head.weight.zero_()
+            head.bias.zero_()
+        net.net.classifier.low_classifier.bias[1] = 10.0  # class 1 = labels[0] = robot
+    segmenter = tmp_path / "segmenter.pt"
+    save_segmenter(net, segmenter)
+    out = tmp_path / "policy.json"
+    args = ["--steps", "3", "--rows", "sir", "sir+predicted", "--threads", "1", "--frames", "4"]
+    args += ["--warmup", "1", "--text-encoder", "hashing", "--no-training"]
+    proc = _run(*args, "--out", str(out), "--fresh", "--segmenter", str(segmenter), timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    results = json.loads(out.read_text())["results"]
+    predicted = results["latency|sir+predicted|1"]
+    assert "transform/PredictedInstances" in predicted["breakdown_ms"]
+    assert "transform/ExtractInstances" not in predicted["breakdown_ms"]
+    assert "transform/ExtractInstances" in results["latency|sir|1"]["breakdown_ms"]
+    assert predicted["nodes_per_step"] == 2  # the robot in each view
+    # without a checkpoint the row is skipped (recorded as such), naming the option
+    sys.path.insert(0, str(SCRIPT.parent))
+    import bench_policy
+    import yaml
+
+    cfg = yaml.safe_load((SCRIPT.parents[1] / "conf" / "sir.yaml").read_text())
+    setup = bench_policy.Setup(
+        model_args={}, scene_graph=cfg["data"]["init_args"]["scene_graph"], grad_clip=None,
+        observations=[], text=None, crop_encoder="crop.pt", labels=(), proprio_dim=0,
+    )  # type: ignore[arg-type]  # fmt: skip
+    with pytest.raises(ImportError, match="--segmenter"):
+        bench_policy.scene_graph_config(setup, bench_policy.ROWS["sir+predicted"])
+    assert _run("--segmenter", str(tmp_path / "nope.pt"), timeout=60).returncode == 2
