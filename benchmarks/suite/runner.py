@@ -430,11 +430,22 @@ def _record_death(cell: Cell, code: int | str) -> None:
 
 
 class LocalLauncher:
-    """Runs the cells one after another, each in a child process of this machine."""
+    """Runs the cells one after another, each in a child process of this machine. Before a
+    cell starts, the data stages of its row run (:func:`prepare_data`: demos, encoders,
+    scene-graph cache, shared by the rows that use them), so the cell's time limit covers
+    its training alone; a failing data stage fails that cell (stage ``data``) and the run
+    goes on."""
 
     def run(self, cells: Sequence[Cell], advance: Callable[[Cell], None]) -> None:
         for cell in cells:
             cell.dir.mkdir(parents=True, exist_ok=True)
+            if cell.state() != "done" and not cell.path(FIT_DONE).exists():
+                try:
+                    prepare_data([cell])
+                except RuntimeError as err:
+                    cell.fail("data", str(err))
+                    advance(cell)
+                    continue
             with open(cell.path("cell.log"), "ab") as log:
                 proc = subprocess.Popen(
                     [sys.executable, "-m", "benchmarks.suite", "cell", str(cell.dir)],
@@ -553,9 +564,10 @@ def prepare_data(cells: Sequence[Cell]) -> None:
         seen.add(cell.spec.row)
         args = [a if not a.startswith("conf/") else str(REPO / a) for a in cell.spec.fit_args]
         cell.root.mkdir(parents=True, exist_ok=True)
+        env = {**_child_env(), "OMP_WAIT_POLICY": "PASSIVE"}  # as the cells' own processes
         proc = subprocess.run(
             [sys.executable, "-m", "sir_pyg.pipeline", "cache", *args],
-            cwd=cell.root, env=_child_env(), capture_output=True, text=True, check=False,
+            cwd=cell.root, env=env, capture_output=True, text=True, check=False,
         )  # fmt: skip
         if proc.returncode != 0:
             raise RuntimeError(

@@ -413,3 +413,36 @@ def test_the_explanations_page_is_built_from_the_cells_rollouts(tmp_path: Path) 
     html = page.read_text()
     assert "sir_l1" in html and "lift_red_cube" in html
     assert "(fig/suite_quick_explanations/report.html)" in doc.read_text()
+
+
+def test_local_launcher_prepares_each_rows_data_before_its_cell(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Data stages run outside the cell's time limit; one that fails fails its cell only."""
+    cells = runner.plan_cells(SMOKE, ["main"], tmp_path / "root")
+    order: list[str] = []
+
+    def prepare(batch: list[Cell]) -> None:
+        (cell,) = batch
+        order.append(f"data {cell.name}")
+        if cell.spec.row == "fc_graph":
+            raise RuntimeError("the data stages of row fc_graph failed (1):\nno GL")
+
+    class Proc:
+        def __init__(self, cmd: list[str], **kwargs: object) -> None:
+            cell = next(c for c in cells if str(c.dir) == cmd[-1])
+            order.append(f"cell {cell.name}")
+            atomic_write_json(cell.path("metrics.json"), fake_metrics(cell.spec))
+
+        def wait(self, timeout: float | None = None) -> int:
+            return 0
+
+    monkeypatch.setattr(runner, "prepare_data", prepare)
+    monkeypatch.setattr(runner.subprocess, "Popen", Proc)
+    states = runner.run_cells(cells, tmp_path / "res", runner.LocalLauncher(), progress=False)
+    assert order[:2] == [f"data {cells[0].name}", f"cell {cells[0].name}"]
+    assert "cell fc_graph/seed0" not in order
+    assert states["fc_graph/seed0"] == "failed"
+    failure = next(c for c in cells if c.spec.row == "fc_graph").failure()
+    assert failure is not None and failure["stage"] == "data" and "no GL" in failure["reason"]
+    assert sum(s == "done" for s in states.values()) == len(cells) - 1
