@@ -10,9 +10,11 @@
 ``fit``, ``validate`` and ``test`` with a :class:`~sir_pyg.data.datamodule.DemoDataModule`
 first run the data stages of :mod:`sir_pyg.pipeline` (each does nothing when its output
 exists): ``collect`` (when the config has a ``collect:`` section), ``pretrain`` (encoders the
-scene graphs name, with a ``pretrain:`` section) and the scene-graph cache. After ``fit``,
-the rollouts of a :class:`~sir_pyg.training.rollout_callback.RolloutEvaluation` callback
-become a report in ``<default_root_dir>/report`` (``--report false``: not).
+scene graphs name, with a ``pretrain:`` section) and the scene-graph cache. The crop encoder
+an image policy starts from (``model.init_args.image.pretrained``) is read when the model is
+built, so a missing one is pre-trained (after collection) before the classes are built.
+After ``fit``, the rollouts of a :class:`~sir_pyg.training.rollout_callback.RolloutEvaluation`
+callback become a report in ``<default_root_dir>/report`` (``--report false``: not).
 
 Configs name classes by import path (``class_path``/``init_args``), so every
 ``LightningModule``/``LightningDataModule`` of the package works without registration.
@@ -450,6 +452,7 @@ class SirCLI(LightningCLI):
 
     def instantiate_classes(self) -> None:
         try:
+            self.pretrain_image_backbone()
             super().instantiate_classes()
         except (ValueError, TypeError) as ex:
             refused = describe_constructor_error(ex)
@@ -510,8 +513,8 @@ class SirCLI(LightningCLI):
             "--pretrain",
             type=EncoderPretraining | None,
             default=None,
-            help="pre-train the missing encoders that data.scene_graph names before "
-            "fitting (sir_pyg.pipeline.pretrain)",
+            help="pre-train the missing encoders that data.scene_graph and "
+            "model.init_args.image.pretrained name before fitting (sir_pyg.pipeline.pretrain)",
         )
         parser.add_argument(
             "--segmenter",
@@ -539,14 +542,64 @@ class SirCLI(LightningCLI):
         cfg = self.config_init[self.subcommand] if self.subcommand else self.config_init
         return cfg.get(key)
 
+    def image_backbone(self) -> str | None:
+        """The crop-encoder checkpoint the model's image encoder starts from
+        (``model.init_args.image.pretrained`` with ``backbone: crop_encoder``, when the
+        observation reads the image settings), or ``None``.
+
+        Raises:
+            ValueError: the image settings are refused (the message names the key).
+        """
+        if not self.link_policy:
+            return None
+        from sir_pyg.policies.settings import resolve_settings
+
+        section = self.config[self.subcommand] if self.subcommand else self.config
+        args = section.get("model.init_args")
+        if args is None:
+            return None
+
+        def plain(value: Any) -> Any:
+            return value.as_dict() if hasattr(value, "as_dict") else value
+
+        observation, head = args.get("observation", "graph"), args.get("head", "diffusion")
+        image = resolve_settings(
+            observation, head, {"image": plain(args.get("image"))}, plain(args.get("encoder"))
+        )["image"]
+        return getattr(image, "pretrained", None)
+
+    def pretrain_image_backbone(self) -> None:
+        """Train the crop encoder that the model's image encoder starts from when it is
+        missing, before the classes are built (the encoder reads the file when built): the
+        data stages up to pre-training, on classes built from the config with the image
+        encoder's default settings in place of its own, so that every other refusal still
+        comes before any data work."""
+        path = self.image_backbone()
+        if path is None or Path(path).is_file():
+            return
+        config = self.config.clone()
+        section = config[self.subcommand] if self.subcommand else config
+        section["model.init_args.image"] = None
+        section["model.init_args.encoder"] = None
+        # ``instantiate`` since jsonargparse 4.49; LightningCLI itself still calls the old name.
+        instantiate = getattr(self.parser, "instantiate", None) or self.parser.instantiate_classes
+        init = instantiate(config)
+        init = init[self.subcommand] if self.subcommand else init
+        if self.held_logs is not None:  # the settings are good: show the pre-training's lines
+            self.held_logs.release()
+        self._data_stages(init.get("data"), init, upto="pretrain")
+
     def run_data_stages(self, upto: str = "cache") -> None:
         """Collect, pre-train and build the cache (stages of :mod:`sir_pyg.pipeline`, in
         that order, stopping after ``upto``) for the instantiated data module."""
+        init = self.config_init[self.subcommand] if self.subcommand else self.config_init
+        self._data_stages(getattr(self, "datamodule", None), init, upto)
+
+    def _data_stages(self, data: Any, init: Any, upto: str) -> None:
         from sir_pyg.data.datamodule import DemoDataModule
         from sir_pyg.pipeline import build_cache, collect_demos, pretrain_encoders
 
-        data = getattr(self, "datamodule", None)
-        collect, pretrain = self._stage_settings("collect"), self._stage_settings("pretrain")
+        collect, pretrain = init.get("collect"), init.get("pretrain")
         if not isinstance(data, DemoDataModule):
             for key, value in (("collect", collect), ("pretrain", pretrain)):
                 if value is not None:
@@ -559,7 +612,11 @@ class SirCLI(LightningCLI):
         if upto == "collect":
             return
         pretrain_encoders(
-            data.data_path, data.scene_graph, pretrain, self._stage_settings("segmenter")
+            data.data_path,
+            data.scene_graph,
+            pretrain,
+            init.get("segmenter"),
+            image_backbone=self.image_backbone(),
         )
         if upto == "pretrain":
             return

@@ -1,6 +1,7 @@
 """Stage 2 of the main job: the node-feature encoders the scene graphs need (crop ResNet,
 PointNet), pre-trained as autoencoders on the demo file's object crops / points, so the main
-job needs no downloaded weights."""
+job needs no downloaded weights; also the crop encoder an image policy starts from
+(``model.image.backbone: crop_encoder``, the "own pre-trained image" row)."""
 
 from __future__ import annotations
 
@@ -21,6 +22,10 @@ from sir_pyg.pretrain.segmenter import SegmenterTraining, train_segmenter
 KEY = "pretrain"
 
 EncoderKind = Literal["crops", "points"]
+
+#: Embedding size of a crop encoder trained for an image policy's backbone: the paper's
+#: ResNet8 crop encoder (37, the length of the label vectors it stands in for).
+IMAGE_BACKBONE_DIM = 37
 
 
 @dataclass(frozen=True)
@@ -113,10 +118,11 @@ def pretrain_encoders(
     scene_graph: SceneGraphConfig,
     settings: EncoderPretraining | None = None,
     segmenter: SegmenterTraining | None = None,
+    image_backbone: str | Path | None = None,
 ) -> dict[str, Path]:
-    """Make sure every encoder checkpoint that ``scene_graph`` names exists, training the
-    missing ones from ``data_path`` with ``settings``. Idempotent: existing checkpoints are
-    kept as they are.
+    """Make sure every encoder checkpoint that ``scene_graph`` names exists, and the one
+    ``image_backbone`` names, training the missing ones from ``data_path`` with
+    ``settings``. Idempotent: existing checkpoints are kept as they are.
 
     Args:
         data_path: the demo file.
@@ -127,14 +133,22 @@ def pretrain_encoders(
             (``scene_graph.segmenter``, :func:`~sir_pyg.pretrain.segmenter.train_segmenter`,
             on the demo file's renders and segmentation); ``None``: a missing one is an
             error. (default: ``None``)
+        image_backbone: the crop-encoder checkpoint an image policy starts from
+            (``model.image.pretrained`` with ``backbone: crop_encoder``); a missing one is
+            trained as the scene graphs' crop encoder is, a ResNet8 with a
+            :data:`IMAGE_BACKBONE_DIM`-d embedding, on the object crops of the scene
+            graphs' cameras. ``lightning fit`` runs this before it builds the model, which
+            reads the file (:class:`sir_pyg.cli.SirCLI`). (default: ``None``)
 
     Returns:
-        ``{"crop_encoder": path, "point_encoder": path, "segmenter": path}`` for the
-        checkpoints used.
+        ``{"crop_encoder": path, "point_encoder": path, "segmenter": path,
+        "image_backbone": path}`` for the checkpoints used.
 
     Raises:
         FileNotFoundError: a checkpoint is missing and its settings are ``None``, or the
             demo file is missing.
+        ValueError: ``image_backbone`` is missing and ``settings`` train another crop
+            encoder than a ResNet8.
     """
     done: dict[str, Path] = {}
     for kind, key, path, dim in (
@@ -177,4 +191,39 @@ def pretrain_encoders(
             rank_zero_info(f"training the instance segmenter -> {seg_path}")
             train_segmenter(data_path, seg_path, segmenter, list(scene_graph.cameras))
         done["segmenter"] = seg_path
+    if image_backbone is not None:
+        done["image_backbone"] = _image_backbone(
+            data_path, Path(image_backbone), settings, scene_graph
+        )
     return done
+
+
+def _image_backbone(
+    data_path: str | Path,
+    path: Path,
+    settings: EncoderPretraining | None,
+    scene_graph: SceneGraphConfig,
+) -> Path:
+    """``path``, the crop encoder of an image policy, trained when missing."""
+    if path.is_file():
+        return path
+    if settings is None:
+        raise FileNotFoundError(
+            f"crop-encoder checkpoint {str(path)!r} (model.image.pretrained) does not exist; "
+            f"set {KEY}: (its training settings, as in conf/sir.yaml) and `lightning fit` or "
+            "`python -m sir_pyg.pipeline pretrain` with the same configs trains it"
+        )
+    if settings.crop_encoder != "resnet8":
+        raise ValueError(
+            f"{KEY}.crop_encoder must be 'resnet8' to train {str(path)!r} "
+            f"(model.image.pretrained: backbone crop_encoder fine-tunes a ResNet8), got "
+            f"{settings.crop_encoder!r}"
+        )
+    if not Path(data_path).is_file():
+        raise FileNotFoundError(
+            f"demo file {str(data_path)!r} does not exist: the image policy's crop encoder is "
+            "pre-trained from it (run the collection stage first)"
+        )
+    rank_zero_info(f"pre-training the image policy's crop encoder -> {path}")
+    cameras = list(scene_graph.cameras)
+    return ensure_encoder("crops", path, data_path, IMAGE_BACKBONE_DIM, settings, cameras)

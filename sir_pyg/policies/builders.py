@@ -75,6 +75,8 @@ def build_encoder(
             film=film,
             goal_channels=goal_dim,
             weights=s.weights,
+            backbone=s.backbone,
+            pretrained=s.pretrained,
         )
 
     def points_encoder() -> PointCloudObservationEncoder:

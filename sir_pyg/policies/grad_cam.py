@@ -4,7 +4,8 @@ instruction-relevant objects.
 The paper argues that SIR's kept sub-graph explains a plan more consistently than pixel
 attributions of an image policy. To put the two side by side, each plan of an image
 baseline gets, per camera, a Grad-CAM map (Selvaraju et al., 2017) on the last stage of
-its ResNet18, computed with captum (:class:`captum.attr.LayerGradCam`, upsampled with
+its ResNet (the ResNet18, or the ResNet8 crop encoder of ``backbone="crop_encoder"``),
+computed with captum (:class:`captum.attr.LayerGradCam`, upsampled with
 :meth:`captum.attr.LayerAttribution.interpolate`), and the share of the map's mass on the
 relevant objects' pixels is recorded beside those pixels' area fraction, the share a
 uniform map would get (:func:`relevant_mass`). The records side is
@@ -119,7 +120,8 @@ def _replay_generator(generator: torch.Generator | None) -> torch.Generator | No
 
 
 def grad_cam(policy: Policy, batch: ObsBatch, generator: torch.Generator | None = None) -> GradCam:
-    r"""Per-view Grad-CAM maps of an image policy's plan on the last ResNet18 stage.
+    r"""Per-view Grad-CAM maps of an image policy's plan on the last stage of its ResNet
+    (:attr:`ImageObservationEncoder.stages`, whichever backbone).
 
     A diffusion policy has no class score to explain, so the target is the executed
     action chunk projected on itself: with :math:`\mathbf{a}(\mathbf{x})` the first

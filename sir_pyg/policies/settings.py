@@ -36,6 +36,8 @@ Head = Literal["diffusion", "bc_transformer"]
 Variant = Literal["none", "random", "naive", "threshold", "topk", "sir"]
 #: Forms of the instruction-grounding loss (``nn.instruction_grounding_loss.GROUNDING_LOSSES``).
 GroundingLoss = Literal["l1", "bce"]
+#: The image encoder's backbones (``image_observation_encoder.BACKBONES``).
+ImageBackbone = Literal["resnet18", "crop_encoder"]
 #: The BC-Transformer head's outputs (``bc_transformer_head.OUTPUTS``).
 BCOutput = Literal["deterministic", "gmm"]
 #: The BC-Transformer head's deterministic criteria (``bc_transformer_head.CRITERIA``).
@@ -274,7 +276,7 @@ class GraphEncoderSettings(_Settings):
 
 @dataclass(frozen=True)
 class ImageEncoderSettings(_Settings):
-    """Settings of the image baselines' ResNet18
+    """Settings of the image baselines' ResNet
     (:class:`~sir_pyg.policies.ImageObservationEncoder`; ``observation: image``,
     ``image_film`` and ``image_pointcloud``). FiLM, the goal size and the number of views
     follow from the observation and the data.
@@ -283,16 +285,27 @@ class ImageEncoderSettings(_Settings):
         out_channels (int, optional): Token width. (default: ``256``)
         weights (str, optional): A ``torchvision`` ``ResNet18_Weights`` name
             (``IMAGENET1K_V1``, ``DEFAULT``), or ``None`` for a random initialisation
-            (offline). (default: ``None``)
+            (offline); ``resnet18`` only. (default: ``None``)
+        backbone (str, optional): ``resnet18`` (torchvision's) or ``crop_encoder`` (the
+            pre-trained ResNet8 crop encoder of ``pretrained``, fine-tuned: the paper's
+            "own pre-trained image" row). (default: ``"resnet18"``)
+        pretrained (str, optional): The crop-encoder checkpoint ``crop_encoder`` starts
+            from (e.g. ``data/encoders/crop_resnet8.pt``; the pre-training stage trains a
+            missing one, see :func:`~sir_pyg.pipeline.pretrain.pretrain_encoders`);
+            required by ``crop_encoder``, refused with ``resnet18``. (default: ``None``)
     """
 
     key: ClassVar[str] = "model.image"
 
     out_channels: int = 256
     weights: str | None = None
+    backbone: ImageBackbone = "resnet18"
+    pretrained: str | None = None
 
     def __post_init__(self) -> None:
-        _check_int(self._name("out_channels"), self.out_channels, 1)
+        name = self._name
+        _check_int(name("out_channels"), self.out_channels, 1)
+        _check_choice(name("backbone"), self.backbone, get_args(ImageBackbone))
         if self.weights is not None:
             from torchvision.models import ResNet18_Weights
 
@@ -300,8 +313,30 @@ class ImageEncoderSettings(_Settings):
             given = self.weights
             if not isinstance(given, str) or given.removeprefix("ResNet18_Weights.") not in names:
                 raise ValueError(
-                    f"{self._name('weights')} must be None or one of {names}, got {self.weights!r}"
+                    f"{name('weights')} must be None or one of {names}, got {self.weights!r}"
                 )
+        if self.pretrained is not None and not isinstance(self.pretrained, str):
+            raise ValueError(
+                f"{name('pretrained')} must be a checkpoint path or None, got {self.pretrained!r}"
+            )
+        if self.backbone == "crop_encoder":
+            if self.pretrained is None or not self.pretrained.strip():
+                raise ValueError(
+                    f"{name('pretrained')} must name the crop-encoder checkpoint that backbone "
+                    f"crop_encoder starts from (e.g. data/encoders/crop_resnet8.pt), got "
+                    f"{self.pretrained!r}"
+                )
+            if self.weights is not None:
+                raise ValueError(
+                    f"{name('weights')} are torchvision ResNet18 weights, not read by backbone "
+                    f"crop_encoder (it starts from {name('pretrained')}); got {self.weights!r}"
+                )
+        elif self.pretrained is not None:
+            raise ValueError(
+                f"{name('pretrained')} is a crop-encoder checkpoint, read by backbone "
+                f"crop_encoder only (the ResNet18 starts from {name('weights')}); got "
+                f"{self.pretrained!r} with backbone {self.backbone!r}"
+            )
 
 
 @dataclass(frozen=True)

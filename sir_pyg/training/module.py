@@ -37,12 +37,15 @@ from sir_pyg.training.schedule import warmup_step_decay
 def model_name(hparams: Mapping[str, Any]) -> str:
     """Short name for result tables from a :class:`PolicyModule`'s hyperparameters (also a
     checkpoint's): the sparsification variant (``fc_graph`` for ``none``) or the observation
-    baseline, with ``+bc`` for the BC-Transformer head."""
+    baseline (``_own`` added when its image encoder starts from the project's own crop
+    encoder, ``image_own``), with ``+bc`` for the BC-Transformer head."""
     if hparams.get("observation", "graph") == "graph":
         variant = (hparams.get("graph") or {}).get("variant", c.VARIANT_SIR)
         name = "fc_graph" if variant == c.VARIANT_NONE else str(variant)
     else:
         name = str(hparams["observation"])
+        if (hparams.get("image") or {}).get("backbone") == "crop_encoder":
+            name += "_own"
     return name + ("+bc" if hparams.get("head") == "bc_transformer" else "")
 
 
@@ -73,7 +76,7 @@ class PolicyModule(L.LightningModule):
         graph: the graph encoder's settings
             (:class:`~sir_pyg.policies.settings.GraphEncoderSettings`; ``observation:
             graph``). (default: ``None``, the defaults)
-        image: the ResNet18's settings
+        image: the image encoder's settings
             (:class:`~sir_pyg.policies.settings.ImageEncoderSettings`; ``image``,
             ``image_film``, ``image_pointcloud``). (default: ``None``)
         pointcloud: the point-cloud encoder's settings

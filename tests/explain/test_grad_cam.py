@@ -45,7 +45,9 @@ GOAL = 64  # the hashing text encoder's width
 ACTION = 3
 
 
-def tiny_policy(observation: str = "image", seed: int = 0) -> Policy:
+def tiny_policy(
+    observation: str = "image", seed: int = 0, image: ImageEncoderSettings | None = None
+) -> Policy:
     torch.manual_seed(seed)
     policy = build_policy(
         observation,
@@ -59,7 +61,7 @@ def tiny_policy(observation: str = "image", seed: int = 0) -> Policy:
         chunk=10,
         token_dim=16,
         graph=GraphEncoderSettings(hidden_channels=16, scorer_hidden_channels=8),
-        image=ImageEncoderSettings(out_channels=16),
+        image=image or ImageEncoderSettings(out_channels=16),
         pointcloud=PointCloudEncoderSettings(
             out_channels=16, num_patches=4, patch_size=8, hidden_channels=16
         ),
@@ -170,6 +172,28 @@ def test_equals_grad_cam_computed_by_hand(observation: str) -> None:
     # The replay is the plan: the same noise gives the plan's normalised chunk.
     planned, _ = policy.plan(batch, torch.Generator().manual_seed(5))
     torch.testing.assert_close(out.actions, policy.normalizer.normalize(planned)[0])
+
+
+@pytest.mark.parametrize("observation", ["image", "image_film"])
+def test_crop_encoder_backbone_equals_grad_cam_computed_by_hand(
+    observation: str, tmp_path: Any
+) -> None:
+    """The own pre-trained row (``backbone: crop_encoder``): the maps are on the last
+    ResNet8 stage, 4 × 4 for 64 × 64 images."""
+    from sir_pyg.encoders import ResNet8, save_encoder
+
+    torch.manual_seed(0)
+    path = save_encoder(ResNet8(embedding_dim=5, widths=(4, 8, 8)), tmp_path / "crop.pt")
+    image = ImageEncoderSettings(out_channels=16, backbone="crop_encoder", pretrained=str(path))
+    policy = tiny_policy(observation, image=image)
+    encoder = image_encoder_of(policy)
+    assert encoder.backbone_name == "crop_encoder" and len(encoder.stages) == 3
+    batch = image_batch()
+    out = grad_cam(policy, batch, torch.Generator().manual_seed(5))
+    low, up = hand_grad_cam(policy, batch, seed=5)
+    assert out.layer_maps.shape == (2, 4, 4) and low.sum() > 0
+    torch.testing.assert_close(out.layer_maps, low, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(out.maps, up, rtol=1e-5, atol=1e-7)
 
 
 # --- (c) determinism, and the agent's chunks unchanged ---------------------------------------

@@ -86,6 +86,48 @@ def test_pretrain_keeps_existing_encoders_and_names_missing_ones(
     assert not (tmp_path / "none.pt").exists()
 
 
+def test_pretrain_trains_a_missing_image_backbone_once(
+    tiny_demo_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``model.image.pretrained`` (``backbone: crop_encoder``): trained as the scene graphs'
+    crop encoder is when missing (the real training: ``tests/training/test_configs.py``),
+    kept when there, refused by name otherwise."""
+    from sir_pyg.encoders import ResNet8, save_encoder
+    from sir_pyg.pipeline.pretrain import IMAGE_BACKBONE_DIM
+
+    calls: list[tuple[Any, ...]] = []
+
+    def train(*args: Any) -> Path:
+        calls.append(args)
+        return save_encoder(ResNet8(embedding_dim=args[3], widths=(4, 4, 4)), args[1])
+
+    monkeypatch.setattr("sir_pyg.pipeline.pretrain.ensure_encoder", train)
+    target = tmp_path / "encoders" / "own.pt"
+    with pytest.raises(
+        FileNotFoundError,
+        match=r"'.*own\.pt' \(model\.image\.pretrained\) does not exist.*pipeline",
+    ):
+        pretrain_encoders(tiny_demo_file, label_box(), None, image_backbone=target)
+    resnet18 = EncoderPretraining(crop_encoder="resnet18")
+    with pytest.raises(ValueError, match=r"pretrain\.crop_encoder must be 'resnet8' .*'resnet18'"):
+        pretrain_encoders(tiny_demo_file, label_box(), resnet18, image_backbone=target)
+    with pytest.raises(FileNotFoundError, match=r"demo file .* image policy's crop encoder"):
+        pretrain_encoders(tmp_path / "none.hdf5", label_box(), EncoderPretraining(), None, target)
+    assert not target.exists() and calls == []
+
+    tiny = EncoderPretraining(max_epochs=1, batch_size=16)
+    graphs = label_box(cameras=("agentview_left",))
+    done = pretrain_encoders(tiny_demo_file, graphs, tiny, image_backbone=target)
+    assert done == {"image_backbone": target} and target.is_file()
+    # A crop encoder like the scene graphs': the paper's 37-d ResNet8, the same settings.
+    assert calls == [
+        ("crops", target, tiny_demo_file, IMAGE_BACKBONE_DIM, tiny, ["agentview_left"])
+    ]
+    assert IMAGE_BACKBONE_DIM == 37
+    assert pretrain_encoders(tiny_demo_file, graphs, tiny, image_backbone=target) == done
+    assert len(calls) == 1  # kept as it is
+
+
 def test_pretrain_trains_a_missing_segmenter_and_the_graphs_come_from_it(
     tiny_demo_file: Path, tmp_path: Path
 ) -> None:

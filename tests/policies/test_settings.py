@@ -24,6 +24,7 @@ from sir_pyg.policies import (
 )
 from sir_pyg.policies.bc_transformer_head import CRITERIA, OUTPUTS
 from sir_pyg.policies.builders import build_encoder, build_head
+from sir_pyg.policies.image_observation_encoder import BACKBONES
 from sir_pyg.policies.settings import (
     HEADS,
     OBSERVATIONS,
@@ -34,6 +35,7 @@ from sir_pyg.policies.settings import (
     DiffusionHeadSettings,
     GraphEncoderSettings,
     GroundingLoss,
+    ImageBackbone,
     ImageEncoderSettings,
     PointCloudEncoderSettings,
     Variant,
@@ -73,6 +75,7 @@ def test_allowed_strings_are_the_packages() -> None:
     assert get_args(GroundingLoss) == GROUNDING_LOSSES
     assert get_args(BCOutput) == OUTPUTS
     assert get_args(BCCriterion) == CRITERIA
+    assert get_args(ImageBackbone) == BACKBONES
     assert set(OBSERVATIONS) == {"graph", "image", "image_film", "pointcloud", "image_pointcloud"}
     assert HEADS == ("diffusion", "bc_transformer")
 
@@ -101,6 +104,32 @@ REFUSED = [
     ),
     (ImageEncoderSettings, {"out_channels": 0}, r"model\.image\.out_channels .*got 0"),
     (ImageEncoderSettings, {"weights": "IMAGENET"}, r"model\.image\.weights .*'IMAGENET'"),
+    (ImageEncoderSettings, {"backbone": "vgg"}, r"model\.image\.backbone must be one of .*'vgg'"),
+    (
+        ImageEncoderSettings,
+        {"backbone": "crop_encoder"},
+        r"model\.image\.pretrained must name the crop-encoder checkpoint .*got None",
+    ),
+    (
+        ImageEncoderSettings,
+        {"backbone": "crop_encoder", "pretrained": " "},
+        r"model\.image\.pretrained must name the crop-encoder checkpoint .*got ' '",
+    ),
+    (
+        ImageEncoderSettings,
+        {"backbone": "crop_encoder", "pretrained": "c.pt", "weights": "DEFAULT"},
+        r"model\.image\.weights are torchvision ResNet18 weights, .*got 'DEFAULT'",
+    ),
+    (
+        ImageEncoderSettings,
+        {"pretrained": "c.pt"},
+        r"model\.image\.pretrained is a crop-encoder checkpoint.*'c\.pt' with backbone 'resnet18'",
+    ),
+    (
+        ImageEncoderSettings,
+        {"pretrained": 3},
+        r"model\.image\.pretrained must be a checkpoint path",
+    ),
     (PointCloudEncoderSettings, {"in_channels": 2}, r"model\.pointcloud\.in_channels .*>= 3"),
     (PointCloudEncoderSettings, {"num_patches": 0}, r"model\.pointcloud\.num_patches .*got 0"),
     (DiffusionHeadSettings, {"width": 30}, r"model\.diffusion\.heads must divide width \(30\)"),
@@ -243,6 +272,19 @@ def test_build_policy_takes_the_typed_settings() -> None:
     assert isinstance(build_head("diffusion", 16, 7, 4), DiffusionHead)
     image = build_encoder("image_film", 0, 0, 8, ["a"], image=ImageEncoderSettings(out_channels=8))
     assert isinstance(image, ImageObservationEncoder) and image.film and image.out_channels == 8
+
+
+def test_build_encoder_passes_the_crop_encoder_backbone(tmp_path: Any) -> None:
+    from sir_pyg.encoders import ResNet8, save_encoder
+
+    path = str(save_encoder(ResNet8(widths=(4, 4, 4)), tmp_path / "crop.pt"))
+    own = ImageEncoderSettings(out_channels=8, backbone="crop_encoder", pretrained=path)
+    assert ImageEncoderSettings.from_dict(own.to_dict()) == own
+    for observation in ("image", "image_film"):
+        image = build_encoder(observation, 0, 0, 8, ["a", "b"], image=own)
+        assert isinstance(image, ImageObservationEncoder)
+        assert (image.backbone_name, image.pretrained) == ("crop_encoder", path)
+        assert image.film == (observation == "image_film") and image.proj.in_features == 37
 
 
 def test_build_policy_refuses_other_types() -> None:

@@ -73,7 +73,7 @@ def test_every_experiment_config_is_listed() -> None:
         EXPERIMENTS
     )
     # variants, baselines, modalities, views, heads, the suite's base, predicted graphs
-    assert len(EXPERIMENTS) == 7 + 4 + 6 + 2 + 1 + 1 + 1
+    assert len(EXPERIMENTS) == 7 + 5 + 6 + 2 + 1 + 1 + 1
 
 
 @pytest.mark.parametrize("config", ["sir.yaml", *EXPERIMENTS])
@@ -107,6 +107,9 @@ def test_fast_dev_run(
                  "--data.init_args.scene_graph.min_confidence", "0.0",
                  "--segmenter.epochs", "2", "--segmenter.every", "3",
                  "--segmenter.batch_size", "4", "--segmenter.val_fraction", "0.0"]  # fmt: skip
+    own = tmp_path / "own_crop_resnet8.pt"
+    if config == "baselines/image_own.yaml":  # its crop encoder, pre-trained by the CLI here
+        args += ["--model.init_args.image.pretrained", str(own)]
     cli = main(args)
     module = cli.model
     assert isinstance(module, PolicyModule)
@@ -119,12 +122,16 @@ def test_fast_dev_run(
     assert module.hparams["node_dim"] == dm.node_dim
     assert module.policy.normalizer.fitted
     assert "train/loss" in cli.trainer.callback_metrics
-    if config == "sir.yaml":
-        # The hyperparameters LightningCLI saved rebuild the agent (rollout workers do this).
+    if config == "baselines/image_own.yaml":
+        assert own.is_file() and module.model_name == "image_own"
+    if config in ("sir.yaml", "baselines/image_own.yaml"):
+        # The hyperparameters LightningCLI saved rebuild the agent (rollout workers do this;
+        # the own pre-trained row reads its crop encoder again, then the trained weights).
         agent = module.agent_factory()()
         agent.reset()
         chunk, views = agent.plan(tiny_observation(3, 2))
-        assert chunk.shape == (10, 7) and set(views) == set(dm.views)
+        assert chunk.shape == (10, 7)
+        assert set(views) == (set(dm.views) if config == "sir.yaml" else set())  # sub-graphs
 
 
 def test_model_class_is_read_from_stacked_configs(tmp_path: Path) -> None:

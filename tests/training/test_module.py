@@ -239,6 +239,16 @@ def test_model_names() -> None:
     assert PolicyModule(node_dim=4, graph={"variant": "none"}).model_name == "fc_graph"
     bc = PolicyModule(node_dim=4, head="bc_transformer", head_kwargs={"width": 32})
     assert bc.model_name == "sir+bc"
+    from sir_pyg.training.module import model_name
+
+    # The own pre-trained image row is told apart from the ResNet18 image row.
+    own = {"backbone": "crop_encoder", "pretrained": "crop.pt"}
+    assert model_name({"observation": "image", "image": own}) == "image_own"
+    assert model_name({"observation": "image_film", "image": own, "head": "bc_transformer"}) == (
+        "image_film_own+bc"
+    )
+    assert model_name({"observation": "image", "image": {"backbone": "resnet18"}}) == "image"
+    assert model_name({"observation": "image", "image": None}) == "image"
 
 
 def test_optimizer_is_fused_adamw_and_steps_like_the_per_tensor_loop(dm, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

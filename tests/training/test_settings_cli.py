@@ -30,6 +30,7 @@ SIR = str(CONF / "sir.yaml")
 BC = str(CONF / "heads" / "bc_transformer.yaml")
 TOPK = str(CONF / "variants" / "topk.yaml")
 IMAGE_POINTCLOUD = str(CONF / "baselines" / "image_pointcloud.yaml")
+IMAGE_OWN = str(CONF / "baselines" / "image_own.yaml")
 ARGS = "--model.init_args."
 
 #: (extra arguments, key named, texts the line holds: the value and what is allowed).
@@ -93,6 +94,21 @@ REFUSED: dict[str, tuple[list[str], str, list[str]]] = {
         [ARGS + "image.weights", "IMAGENET"],
         "model.init_args.image.weights",
         ["'IMAGENET1K_V1'", "'IMAGENET'"],
+    ),
+    "image backbone": (
+        [ARGS + "image.backbone", "vgg"],
+        "model.init_args.image.backbone",
+        ["'resnet18'", "'crop_encoder'", "'vgg'"],
+    ),
+    "crop encoder without its checkpoint": (
+        [ARGS + "observation", "image", ARGS + "image.backbone", "crop_encoder"],
+        "model.init_args.image.pretrained",
+        ["crop-encoder checkpoint", "got None"],
+    ),
+    "torchvision weights for the crop encoder": (
+        ["-c", IMAGE_OWN, ARGS + "image.weights", "IMAGENET1K_V1"],
+        "model.init_args.image.weights",
+        ["not read by backbone crop_encoder", "'IMAGENET1K_V1'"],
     ),
     "point features": (
         [ARGS + "pointcloud.in_channels", "2"],
@@ -209,6 +225,45 @@ def test_experiment_configs_are_partial_overrides(data_work: list[str]) -> None:
     )
     assert legacy.hparams["head_kwargs"] is None
     assert data_work == []
+
+
+def test_own_pretrained_image_row_starts_from_its_checkpoint(data_work: list[str]) -> None:
+    """``conf/baselines/image_own.yaml`` with its crop encoder in place (the working
+    directory is the test's): the image encoder is that ResNet8, named ``image_own``."""
+    from sir_pyg.encoders import ResNet8, read_checkpoint, save_encoder
+    from sir_pyg.policies import ImageObservationEncoder
+
+    path = "data/encoders/crop_resnet8.pt"
+    torch.manual_seed(0)
+    save_encoder(ResNet8(), path)
+    model = _model("-c", IMAGE_OWN)
+    own = ImageEncoderSettings(out_channels=128, backbone="crop_encoder", pretrained=path)
+    assert model.hparams["image"] == own.to_dict() and model.model_name == "image_own"
+    encoder = model.policy.encoder
+    assert isinstance(encoder, ImageObservationEncoder) and encoder.pretrained == path
+    saved = read_checkpoint(path)["state_dict"]["stem.0.weight"]
+    assert torch.equal(encoder.stem[0].weight, saved)
+    assert data_work == []
+
+
+def test_a_missing_image_backbone_is_pretrained_before_the_model_is_built(
+    data_work: list[str], capfd: pytest.CaptureFixture[str]
+) -> None:
+    """The model reads the crop encoder when built, so the CLI pre-trains a missing one
+    first; the settings are still refused before any data work."""
+    assert not Path("data/encoders/crop_resnet8.pt").exists()
+    own = ["fit", "-c", SIR, "-c", IMAGE_OWN, "--trainer.accelerator", "cpu"]
+    line = _refusal([*own, "--data.init_args.val_fraction", "1.5"], capfd)
+    assert line.startswith("lightning: error: data.init_args.val_fraction: "), line
+    line = _refusal([*own, "--pretrain.max_epochs", "0"], capfd)
+    assert line.startswith("lightning: error: pretrain.max_epochs: "), line
+    line = _refusal([*own, ARGS + "diffusion.heads", "3"], capfd)  # checked by the model
+    assert line.startswith("lightning: error: model.init_args.diffusion.heads: "), line
+    assert data_work == []
+    # Good settings: pre-training is the first data work (the recording stub stops it).
+    with pytest.raises(AssertionError, match="pretrain_encoders ran"):
+        main([*own, "--collect", "null"])
+    assert data_work == ["pretrain_encoders"]
 
 
 class _BuiltError(Exception):
