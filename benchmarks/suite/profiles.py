@@ -93,6 +93,9 @@ ROWS: dict[str, Row] = {
         Row("pointcloud", "Point cloud", ("baselines/pointcloud.yaml",), kind="pointcloud"),
         Row("image_pointcloud", "Image+point cloud", ("baselines/image_pointcloud.yaml",),
             kind="image"),
+        Row("image_own", "Own pre-trained image", ("baselines/image_own.yaml",), kind="image",
+            note="the crop encoder (ResNet8) pre-trained on the suite's frames, fine-tuned on "
+                 "whole frames (the paper's own pre-trained image)"),
         Row("bc_image", "Image (BC-T)", ("baselines/image.yaml", _BC), kind="image"),
         Row("bc_topk", "TopK (BC-T)", ("variants/topk.yaml", _BC)),
         Row("bc_sir", "SIR (BC-T)", ("variants/sir_l1.yaml", _BC)),
@@ -151,7 +154,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                    ("random", "naive", "threshold", "topk", "sir_l1", "sir_bce")),
         Experiment("features", "Node features and baselines",
                    ("label_box", "crop", "sir_l1", "fusion", "points", "image_film",
-                    "pointcloud", "image_pointcloud")),
+                    "pointcloud", "image_pointcloud", "image_own")),
         Experiment("distractors", "Unseen distractor objects (0 vs 3-9)",
                    ("image", "fc_graph", "threshold", "topk", "sir_l1"), distractors=True),
         Experiment("bc_transformer", "BC-Transformer head", ("bc_image", "bc_topk", "bc_sir")),

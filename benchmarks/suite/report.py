@@ -31,7 +31,7 @@ COMPARISONS: dict[str, tuple[tuple[str, str], ...]] = {
     "sparsification": (("sir_l1", "topk"), ("sir_bce", "topk"), ("sir_l1", "threshold"),
                        ("topk", "random")),
     "features": (("sir_l1", "label_box"), ("sir_l1", "fusion"), ("sir_l1", "points"),
-                 ("sir_l1", "pointcloud")),
+                 ("sir_l1", "pointcloud"), ("sir_l1", "image_own"), ("image_own", "image")),
     "bc_transformer": (("bc_sir", "bc_topk"), ("bc_sir", "bc_image")),
     "predicted": (("sir_l1_on_predicted", "sir_l1"), ("fc_graph_on_predicted", "fc_graph"),
                   ("sir_predicted", "sir_l1"), ("fc_graph_predicted", "fc_graph"),
