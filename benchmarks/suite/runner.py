@@ -258,9 +258,10 @@ def _ensure_segmenter(cell: Cell) -> None:
     args = [a if not a.startswith("conf/") else str(REPO / a) for a in cell.spec.fit_args]
     args += ["-c", str(REPO / "conf" / PREDICTED_EVALUATION)]
     with open(cell.path("fit.log"), "ab") as log:
+        env = {**_child_env(), "OMP_WAIT_POLICY": "PASSIVE"}  # spinning OpenMP: 10x slower
         proc = subprocess.run(
             [sys.executable, "-m", "sir_pyg.pipeline", "pretrain", *args],
-            cwd=cell.root, env=_child_env(), stdout=log, stderr=subprocess.STDOUT, check=False,
+            cwd=cell.root, env=env, stdout=log, stderr=subprocess.STDOUT, check=False,
         )  # fmt: skip
     if proc.returncode != 0:
         tail = cell.path("fit.log").read_text(errors="replace").strip().splitlines()[-15:]
