@@ -172,6 +172,11 @@ def main() -> None:
         stem_stride=args.stem_stride,
         use_depth=not args.rgb_only,
     )
+    if args.cameras is None:
+        # The file's cameras by name, as the pipeline's pretrain stage records them (its
+        # scene-graph cameras): either then reuses the other's checkpoint.
+        with DemoReader(args.train_file) as reader:
+            args.cameras = list(reader.cameras(reader.demo_keys[0]))
     existed = args.checkpoint.exists()
     start = time.perf_counter()
     train_segmenter(args.train_file, args.checkpoint, settings, cameras=args.cameras)
