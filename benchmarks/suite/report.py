@@ -414,14 +414,18 @@ def success_figure(results: SuiteResults, rows: Sequence[str], title: str, path:
 
 
 def explanations_html(
-    profile: Profile, root: Path, out_dir: Path, max_timeline_episodes: int = 8
+    profile: Profile, root: Path, out: Path, max_timeline_episodes: int = 8
 ) -> Path | None:
     """The explanations experiment as one HTML page (:func:`sir_pyg.explain.build_report`)
     from the rollouts of its rows' cells under ``root`` (the run directory; rollouts are not
     kept in git): success tables, explanation metrics, most relevant nodes, figures and a
-    timeline of the first ``max_timeline_episodes`` episodes. ``None`` when no cell of
-    those rows has rollouts.
+    timeline of the first ``max_timeline_episodes`` episodes, written to ``out`` (the
+    self-contained page only: its figures are inlined, the report's other files are not
+    kept). ``None`` when no cell of those rows has rollouts.
     """
+    import shutil
+    import tempfile
+
     from benchmarks.suite.runner import ROLLOUTS
     from sir_pyg.explain.report import build_report
 
@@ -434,13 +438,18 @@ def explanations_html(
     ]
     if not paths:
         return None
-    return build_report(
-        paths,
-        out_dir,
-        title=f"Benchmarks suite ({profile.name}): {EXPERIMENTS['explanations'].title}",
-        max_frames_per_episode=0,
-        max_timeline_episodes=max_timeline_episodes,
-    )
+    with tempfile.TemporaryDirectory(prefix="suite_explanations_") as tmp:
+        page = build_report(
+            paths,
+            tmp,
+            title=f"Benchmarks suite ({profile.name}): {EXPERIMENTS['explanations'].title}",
+            max_frames_per_episode=0,
+            max_timeline_episodes=max_timeline_episodes,
+            dpi=60,
+        )
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(page, out)
+    return Path(out)
 
 
 def write_report(
@@ -455,7 +464,7 @@ def write_report(
     ``benchmarks/results/suite/<profile>``; beside any other folder's JSON), or ``doc`` and
     ``figures``, and ``summary.json`` (the tables' numbers) beside the per-cell JSON. With
     the run directory ``root``, the explanations experiment's HTML page goes to
-    ``<figures>/suite_<profile>_explanations/report.html`` (:func:`explanations_html`).
+    ``<figures>/suite_<profile>_explanations.html`` (:func:`explanations_html`).
 
     Returns:
         The markdown file.
@@ -485,7 +494,7 @@ def write_report(
         )
     page = None
     if root is not None and "explanations" in experiments:
-        page = explanations_html(profile, root, figures / f"suite_{profile.name}_explanations")
+        page = explanations_html(profile, root, figures / f"suite_{profile.name}_explanations.html")
     if page is not None:
         text += (
             f"\nThe explanations experiment as one page (metrics, most relevant nodes, "

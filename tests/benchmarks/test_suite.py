@@ -394,7 +394,7 @@ def test_the_explanations_page_is_built_from_the_cells_rollouts(tmp_path: Path) 
 
     root, res = tmp_path / "root", tmp_path / "res"
     res.mkdir()
-    assert report.explanations_html(QUICK, root, tmp_path / "page") is None  # nothing run
+    assert report.explanations_html(QUICK, root, tmp_path / "page.html") is None  # nothing run
     for cell in runner.plan_cells(QUICK, ["explanations", "distractors"], root):
         m = fake_metrics(cell.spec)
         (res / f"{cell.spec.row}_seed{cell.spec.seed}.json").write_text(json.dumps(m))
@@ -409,10 +409,13 @@ def test_the_explanations_page_is_built_from_the_cells_rollouts(tmp_path: Path) 
         QUICK, ["explanations", "distractors"], res, doc=tmp_path / "results.md",
         figures=tmp_path / "fig", root=root,
     )  # fmt: skip
-    page = tmp_path / "fig" / "suite_quick_explanations" / "report.html"
+    page = tmp_path / "fig" / "suite_quick_explanations.html"
     html = page.read_text()
     assert "sir_l1" in html and "lift_red_cube" in html
-    assert "(fig/suite_quick_explanations/report.html)" in doc.read_text()
+    assert "(fig/suite_quick_explanations.html)" in doc.read_text()
+    assert sorted(p.name for p in (tmp_path / "fig").iterdir() if "explanations" in p.name) == [
+        "suite_quick_explanations.html"
+    ]  # the page alone: its figures are inlined
 
 
 def test_local_launcher_prepares_each_rows_data_before_its_cell(
