@@ -16,7 +16,6 @@ from typing import Any
 from sir_pyg.data.scene_graph_config import SceneGraphConfig
 from sir_pyg.envs.protocol import EnvFactory
 from sir_pyg.eval.runner import RolloutResults, run
-from sir_pyg.safe_load import load_torch_file
 from sir_pyg.training.module import AgentFactory, model_name
 
 
@@ -35,15 +34,8 @@ def checkpoint_agent_factory(
         FileNotFoundError: no such file.
         ValueError: not a PolicyModule checkpoint.
     """
-    ckpt = load_torch_file(checkpoint, what="policy checkpoint", trust=trust_checkpoint)
-    if not isinstance(ckpt, dict) or "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
-        raise ValueError(f"{checkpoint}: not a PolicyModule checkpoint (no hyper_parameters)")
-    return AgentFactory(
-        ckpt["hyper_parameters"],
-        ckpt["state_dict"],
-        seed=seed,
-        compile=compile,
-        grad_cam=grad_cam,
+    return AgentFactory.from_checkpoint(
+        checkpoint, trust_checkpoint, seed=seed, compile=compile, grad_cam=grad_cam
     )
 
 

@@ -6,6 +6,7 @@ import dataclasses
 import functools
 import inspect
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import lightning as L
@@ -339,6 +340,26 @@ class AgentFactory:
         self.policy_threads = policy_threads
         self.grad_cam = grad_cam
 
+    @classmethod
+    def from_checkpoint(
+        cls, checkpoint: str | Path, trust_checkpoint: bool = False, **options: Any
+    ) -> AgentFactory:
+        """The factory of a Lightning checkpoint of :class:`PolicyModule`, read with
+        ``torch.load(weights_only=True)`` unless ``trust_checkpoint``; ``options`` are the
+        factory's (``seed``, ``compile``, ``policy_threads``, ``grad_cam``).
+
+        Raises:
+            FileNotFoundError: no such file.
+            UntrustedFileError: the file holds pickled objects and ``trust_checkpoint`` is
+                off.
+            ValueError: not a readable torch file, or not a :class:`PolicyModule`
+                checkpoint.
+        """
+        ckpt = load_torch_file(checkpoint, what="policy checkpoint", trust=trust_checkpoint)
+        if not isinstance(ckpt, dict) or "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
+            raise ValueError(f"{checkpoint}: not a PolicyModule checkpoint (no hyper_parameters)")
+        return cls(ckpt["hyper_parameters"], ckpt["state_dict"], **options)
+
     def module(self) -> PolicyModule:
         module = PolicyModule(**init_hparams(self.hparams))
         module.load_state_dict(self.state_dict)
@@ -444,12 +465,9 @@ def load_agent(
         UntrustedFileError: the file holds pickled objects and ``trust_checkpoint`` is off.
         ValueError: not a readable torch file, or not a :class:`PolicyModule` checkpoint.
     """
-    ckpt = load_torch_file(checkpoint, what="policy checkpoint", trust=trust_checkpoint)
-    if not isinstance(ckpt, dict) or "hyper_parameters" not in ckpt or "state_dict" not in ckpt:
-        raise ValueError(f"{checkpoint}: not a PolicyModule checkpoint (no hyper_parameters)")
-    return AgentFactory(
-        ckpt["hyper_parameters"],
-        ckpt["state_dict"],
+    return AgentFactory.from_checkpoint(
+        checkpoint,
+        trust_checkpoint,
         seed=seed,
         compile=compile,
         policy_threads=policy_threads,
