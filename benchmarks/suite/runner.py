@@ -250,10 +250,11 @@ def predicted_scene_graph() -> dict[str, Any]:
     return settings
 
 
-def _ensure_segmenter(cell: Cell) -> None:
-    """Train the segmenter of :data:`PREDICTED_EVALUATION` on the profile's demos unless it
-    exists (the pretrain stage, as a row trained on predicted graphs would)."""
-    if (cell.root / predicted_scene_graph()["segmenter"]).is_file():
+def _ensure_segmenter(cell: Cell, segmenter: str) -> None:
+    """Train the segmenter of :data:`PREDICTED_EVALUATION` (``segmenter``, relative to the run
+    directory) on the profile's demos unless it exists (the pretrain stage, as a row trained
+    on predicted graphs would)."""
+    if (cell.root / segmenter).is_file():
         return
     args = [a if not a.startswith("conf/") else str(REPO / a) for a in cell.spec.fit_args]
     args += ["-c", str(REPO / "conf" / PREDICTED_EVALUATION)]
@@ -277,36 +278,34 @@ def _evaluate(cell: Cell) -> None:
     ckpt = cell.dir / "checkpoints" / "last.ckpt"
     if not ckpt.is_file():
         raise FileNotFoundError(f"{ckpt}: the training wrote no last.ckpt")
+    # (rollouts file, model name, seeds, distractor count, options) of each evaluation.
+    runs: list[tuple[str, str, tuple[int, ...], int, dict[str, Any]]] = [
+        (ROLLOUTS, spec.row, seeds, count, {"grad_cam": spec.grad_cam})
+        for count, seeds in sorted(spec.distractor_seeds.items())
+    ]
+    if spec.predicted:
+        predicted = predicted_scene_graph()
+        runs += [
+            (PREDICTED_ROLLOUTS, row, seeds, 0, {"scene_graph": predicted})
+            for row, seeds in sorted(spec.predicted.items())
+        ]
     # The checkpoint names its encoders relative to the run directory, as fit saw them.
     with _working_directory(cell.root):
-        for count, seeds in sorted(spec.distractor_seeds.items()):
+        if spec.predicted:
+            _ensure_segmenter(cell, predicted["segmenter"])
+        for rollouts, model, seeds, count, options in runs:
             evaluate_checkpoint(
                 ckpt,
-                cell.path(ROLLOUTS),
+                cell.path(rollouts),
                 tasks=list(spec.tasks),
                 episodes=len(seeds),
                 seeds=list(seeds),
                 distractors=count,
                 workers=spec.eval_workers,
-                model=spec.row,
+                model=model,
                 train_seed=spec.seed,
                 progress=False,
-                grad_cam=spec.grad_cam,
-            )
-        if spec.predicted:
-            _ensure_segmenter(cell)
-        for row, seeds in sorted(spec.predicted.items()):
-            evaluate_checkpoint(
-                ckpt,
-                cell.path(PREDICTED_ROLLOUTS),
-                tasks=list(spec.tasks),
-                episodes=len(seeds),
-                seeds=list(seeds),
-                workers=spec.eval_workers,
-                model=row,
-                train_seed=spec.seed,
-                progress=False,
-                scene_graph=predicted_scene_graph(),
+                **options,
             )
 
 
