@@ -102,6 +102,8 @@ class CellSpec:
             cell's row. (default: none)
         grad_cam: the evaluation records Grad-CAM summaries (image rows). (default:
             ``False``)
+        horizons: control steps per episode by family or task id, over the environments'
+            defaults. (default: none, the defaults)
     """
 
     profile: str
@@ -116,6 +118,7 @@ class CellSpec:
     timeout: float
     predicted: dict[str, tuple[int, ...]] = field(default_factory=dict)
     grad_cam: bool = False
+    horizons: dict[str, int] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -133,6 +136,8 @@ class CellSpec:
             del d["predicted"]
         if not self.grad_cam:  # likewise
             del d["grad_cam"]
+        if not self.horizons:  # likewise
+            del d["horizons"]
         return d
 
     @classmethod
@@ -155,6 +160,7 @@ class CellSpec:
                     str(k): tuple(int(s) for s in v) for k, v in d.get("predicted", {}).items()
                 },
                 grad_cam=bool(d.get("grad_cam", False)),
+                horizons={str(k): int(v) for k, v in d.get("horizons", {}).items()},
             )
         except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise ValueError(f"not a cell spec: {type(err).__name__}: {err}") from None

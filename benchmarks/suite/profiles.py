@@ -13,6 +13,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from sir_pyg.envs.tasks import FAMILIES
+
 __all__ = [
     "DISTRACTOR_RANGE",
     "EXPERIMENTS",
@@ -189,6 +191,9 @@ class Profile:
         overrides: ``lightning fit`` arguments of every cell (batch size, pre-training).
         eval_workers: rollout processes per cell.
         cell_timeout: seconds a cell's training may take before it is recorded as failed.
+        horizons: evaluation control steps per episode by family or task id, over the
+            environments' defaults (lift 200, stack 300, place 300, topple 150). (default:
+            the defaults)
         description: how the sizes were chosen.
     """
 
@@ -204,6 +209,7 @@ class Profile:
     overrides: tuple[str, ...] = ()
     eval_workers: int = 2
     cell_timeout: float = 2700.0
+    horizons: dict[str, int] = field(default_factory=dict)
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -225,6 +231,16 @@ class Profile:
             value = getattr(self, key)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"profile {self.name!r}: {key} must be >= 1, got {value!r}")
+        for key, value in self.horizons.items():
+            if key not in FAMILIES and key not in self.tasks:
+                raise ValueError(
+                    f"profile {self.name!r}: horizons key {key!r} is neither a family "
+                    f"{sorted(FAMILIES)} nor one of its tasks"
+                )
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(
+                    f"profile {self.name!r}: horizons[{key!r}] must be an int >= 1, got {value!r}"
+                )
 
     def experiment_rows(self, experiment: str) -> tuple[str, ...]:
         """The rows of ``experiment`` in this profile."""
@@ -265,10 +281,17 @@ PROFILES: dict[str, Profile] = {
         ),
         Profile(
             "quick",
-            tasks=QUICK_TASKS, demos_per_task=10, epochs=15, image_epochs=10, episodes=8,
+            tasks=QUICK_TASKS, demos_per_task=20, epochs=8, image_epochs=6, episodes=8,
             seeds=(0, 1), experiments=_ALL,
             rows={"features": ("label_box", "sir_l1", "fusion", "points", "pointcloud")},
-            description="the 2-core CPU profile",
+            overrides=("--data.init_args.stride", "2"),
+            horizons={"lift": 120, "stack": 220, "place": 220, "topple": 100},
+            description=(
+                "the 2-core CPU profile: 20 demos per task with every second frame as a "
+                "training window (neighbouring frames are near-duplicates), 8 epochs (6 for "
+                "image rows); evaluation horizons about twice the expert's mean episode "
+                "(lift 46, stack 85, place 96, topple 39 steps) and above its longest"
+            ),
         ),
         Profile(
             "paper",

@@ -334,7 +334,15 @@ def render_markdown(profile: Profile, experiments: Sequence[str], results: Suite
         f"{profile.demos_per_task} demos per task; {profile.epochs} epochs "
         f"({profile.image_epochs} for image rows); training seeds {list(profile.seeds)}; "
         f"{profile.episodes} evaluation episodes per (task, seed, distractor setting), "
-        "evaluation seeds disjoint from the collection's, the same for every row.",
+        "evaluation seeds disjoint from the collection's, the same for every row; "
+        + (
+            "horizons "
+            + ", ".join(f"{k} {v}" for k, v in profile.horizons.items())
+            + " control steps"
+            if profile.horizons
+            else "the environments' default horizons"
+        )
+        + f". Sizes: {profile.description}.",
         "",
         "A cell: success in percent, Wilson 95 % interval of the episodes pooled over the "
         "training seeds, (n = episodes), and each seed's rate. A comparison: the paired "

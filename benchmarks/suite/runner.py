@@ -143,6 +143,7 @@ def plan_cells(profile: Profile, experiments: Sequence[str], root: Path) -> list
                 timeout=profile.cell_timeout,
                 predicted=predicted,
                 grad_cam=ROWS[row].grad_cam,
+                horizons=dict(profile.horizons),
             )
             cells.append(Cell(root, spec))
     return cells
@@ -305,6 +306,7 @@ def _evaluate(cell: Cell) -> None:
                 model=model,
                 train_seed=spec.seed,
                 progress=False,
+                horizons=spec.horizons or None,
                 **options,
             )
 

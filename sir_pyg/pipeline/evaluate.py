@@ -79,6 +79,7 @@ def evaluate_checkpoint(
     env_factory: EnvFactory | None = None,
     scene_graph: Mapping[str, Any] | None = None,
     grad_cam: bool = False,
+    horizons: Mapping[str, int] | None = None,
 ) -> RolloutResults:
     """Roll out ``checkpoint`` on ``episodes`` seeded episodes of each task and distractor
     count, appending the records to ``out``.
@@ -109,10 +110,13 @@ def evaluate_checkpoint(
         grad_cam: record each plan's per-camera Grad-CAM share on the relevant objects
             (image policies only, needs captum: :class:`~sir_pyg.policies.agent.PolicyAgent`).
             (default: ``False``)
+        horizons: control steps per episode by task id or family, over the environments'
+            defaults (:func:`sir_pyg.eval.runner.resolve_horizons`). (default: ``None``)
 
     Raises:
         ValueError: ``scene_graph`` names an unknown or an input-changing setting;
-            ``grad_cam`` for a policy without an image encoder.
+            ``grad_cam`` for a policy without an image encoder; a ``horizons`` key that is
+            neither a task id nor a family, or a horizon < 1.
     """
     factory = checkpoint_agent_factory(checkpoint, compile=compile, grad_cam=grad_cam)
     name = model or model_name(factory.hparams)
@@ -137,4 +141,5 @@ def evaluate_checkpoint(
         train_seed=train_seed,
         save_frames=save_frames,
         env_factory=env_factory,
+        horizons=horizons,
     )

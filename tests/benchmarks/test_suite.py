@@ -66,6 +66,36 @@ def test_unknown_names_are_refused_by_name() -> None:
             episodes=1, seeds=(0,), experiments=("main",), rows={"main": ("sir",)},
         )  # fmt: skip
     assert profiles.select_experiments(QUICK, ["explanations"]) == ["explanations", "distractors"]
+    sizes = dict(tasks=("lift_red_cube",), demos_per_task=1, epochs=1, image_epochs=1,
+                 episodes=1, seeds=(0,), experiments=("main",))  # fmt: skip
+    with pytest.raises(ValueError, match=r"horizons key 'lift_blue_cylinder' is neither a fam"):
+        profiles.Profile("x", horizons={"lift_blue_cylinder": 50}, **sizes)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"horizons\['lift'\] must be an int >= 1, got 0"):
+        profiles.Profile("x", horizons={"lift": 0}, **sizes)  # type: ignore[arg-type]
+    profiles.Profile("x", horizons={"lift_red_cube": 50, "stack": 9}, **sizes)  # type: ignore[arg-type]
+
+
+def test_horizons_are_part_of_a_cells_plan(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    cells = runner.plan_cells(QUICK, ["main"], tmp_path)
+    (quick,) = [c for c in cells if c.spec.name == "sir_bce/seed0"]
+    assert quick.spec.horizons == QUICK.horizons and QUICK.horizons
+    assert CellSpec.from_dict(quick.spec.to_dict()) == quick.spec
+    (smoke,) = [c for c in runner.plan_cells(SMOKE, ["main"], tmp_path) if c.spec.row == "sir_l1"]
+    assert "horizons" not in smoke.spec.to_dict()  # older specs' fingerprints stay
+    spec = quick.spec.to_dict()
+    longer = CellSpec.from_dict({**spec, "horizons": {**spec["horizons"], "lift": 200}})
+    assert longer.fingerprint() != quick.spec.fingerprint()
+    # the evaluation runs with them
+    calls: list[dict[str, object]] = []
+    monkeypatch.setattr(
+        "sir_pyg.pipeline.evaluate.evaluate_checkpoint", lambda *a, **kw: calls.append(kw)
+    )
+    assert not quick.spec.predicted  # no segmenter is trained for it
+    ckpt = quick.dir / "checkpoints" / "last.ckpt"
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"")
+    runner._evaluate(quick)
+    assert calls and all(kw["horizons"] == QUICK.horizons for kw in calls)
 
 
 # -- plan and cells ----------------------------------------------------------------------------

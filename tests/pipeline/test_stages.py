@@ -267,6 +267,9 @@ def test_fit_runs_pretrain_and_cache_before_fitting_then_reports(
     assert call["tasks"] == ["lift_red_cube"] and call["episodes"] == 2
     assert call["workers"] == 2 and call["out"] == out and call["model"] == "sir"
     assert call["cameras"] == list(cli.datamodule.scene_graph.cameras)
+    assert call["horizons"] is None  # the environments' defaults
+    evaluate_checkpoint(ckpt, out, tasks=["lift_red_cube"], horizons={"lift": 120})
+    assert calls[-1]["horizons"] == {"lift": 120}
 
     # Scene-graph settings that only change how nodes are found can be replaced for one
     # evaluation (a policy trained on ground-truth graphs run on predicted ones) ...
