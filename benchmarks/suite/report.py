@@ -22,7 +22,19 @@ from benchmarks.suite.cells import REPO, read_json
 from benchmarks.suite.profiles import EXPERIMENTS, ROWS, Profile
 from sir_pyg.statistics import Interval, PairedDifference, paired_difference, pooled_wilson
 
-__all__ = ["COMPARISONS", "SuiteResults", "explanations_html", "load_results", "write_report"]
+__all__ = [
+    "COMPARISONS",
+    "READINGS",
+    "Reading",
+    "SuiteResults",
+    "explanations_html",
+    "load_readings",
+    "load_results",
+    "write_report",
+]
+
+#: The hand-written readings of a results folder's tables (:func:`load_readings`).
+READINGS = "readings.md"
 
 #: The paper's comparisons, per experiment: (a, b) is reported as rate(a) − rate(b).
 COMPARISONS: dict[str, tuple[tuple[str, str], ...]] = {
@@ -321,8 +333,130 @@ def _header(results: SuiteResults, rows: Sequence[str]) -> str:
     )
 
 
-def render_markdown(profile: Profile, experiments: Sequence[str], results: SuiteResults) -> str:
-    """``docs/results.md``: one section per experiment."""
+def _experiment(name: str, rows: Sequence[str], results: SuiteResults) -> list[str]:
+    """One experiment's tables (below its header)."""
+    out: list[str] = []
+    if not any(results.seeds(r) for r in rows):
+        out += ["Rows: " + ", ".join(ROWS[r].label for r in rows) + ".", ""]
+        return out
+    if name == "distractors":
+        out += [distractor_table(results, rows), ""]
+        return out
+    if name == "explanations":
+        out += [explanation_table(results, rows), ""]
+        attributed = [r for r in ROWS if ROWS[r].grad_cam and results.seeds(r)]
+        cams = grad_cam_table(results, attributed, rows[0])
+        if cams:
+            out += ["Pixel attributions (Grad-CAM on the last ResNet stage, target: the "
+                    "executed action chunk projected on itself) against the kept "
+                    "sub-graph; relevant = the instruction's objects, robot and gripper:",
+                    "", cams, ""]  # fmt: skip
+        for row in rows[:1]:
+            table = top_nodes_table(results, row)
+            if table:
+                out += [f"Five most relevant nodes per task, {ROWS[row].label}, seed "
+                        f"{results.seeds(row)[0]}:", "", table, ""]  # fmt: skip
+        return out
+    out += [success_table(results, rows), ""]
+    lines = _comparisons(results, COMPARISONS.get(name, ()))
+    if lines:
+        out += ["Paired differences:", "", *lines, ""]
+    notes = [f"- {ROWS[r].label}: {ROWS[r].note}" for r in rows if ROWS[r].note]
+    if notes:
+        out += ["Rows:", "", *notes, ""]
+    return out
+
+
+@dataclass(frozen=True)
+class Reading:
+    """A hand-written reading of one experiment's table.
+
+    Attributes:
+        cells: the done cells (``row/seed<k>``) the reading was written for.
+        text: the reading (markdown).
+    """
+
+    cells: frozenset[str]
+    text: str
+
+
+def load_readings(path: Path) -> dict[str, Reading]:
+    """The readings in ``path``: ``## <experiment>`` sections, each starting with a line
+    ``cells: <row>/seed<k> ...`` (the done cells it was written for) and then its text.
+    No file: no readings.
+
+    Raises:
+        ValueError: an unknown experiment, a repeated one, a section without its
+            ``cells:`` line, a malformed cell name or text before the first section
+            (named with the file and line).
+    """
+    if not Path(path).is_file():
+        return {}
+    out: dict[str, Reading] = {}
+    current: str | None = None
+    cells: frozenset[str] | None = None
+    body: list[str] = []
+
+    def close() -> None:
+        if current is not None:
+            assert cells is not None
+            out[current] = Reading(cells, "\n".join(body).strip())
+
+    for number, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), 1):
+        where = f"{path}:{number}"
+        if line.startswith("## "):
+            close()
+            current, cells, body = line[3:].strip(), None, []
+            if current not in EXPERIMENTS:
+                raise ValueError(f"{where}: unknown experiment {current!r}; experiments: "
+                                 f"{list(EXPERIMENTS)}")  # fmt: skip
+            if current in out:
+                raise ValueError(f"{where}: experiment {current!r} has a reading already")
+        elif current is None:
+            if line.strip():
+                raise ValueError(f"{where}: text before the first '## <experiment>' line")
+        elif cells is None:
+            if not line.strip():
+                continue
+            if not line.startswith("cells:"):
+                raise ValueError(f"{where}: a reading starts with 'cells: <row>/seed<k> ...' "
+                                 f"(the cells it was written for), got {line[:60]!r}")  # fmt: skip
+            names = line[len("cells:") :].split()
+            for name in names:
+                row, _, seed = name.partition("/seed")
+                if row not in ROWS or not seed.isdigit():
+                    raise ValueError(f"{where}: {name!r} is not a cell (<row>/seed<k>)")
+            cells = frozenset(names)
+        else:
+            body.append(line)
+    if current is not None and cells is None:
+        raise ValueError(f"{path}: the reading of {current!r} has no 'cells:' line")
+    close()
+    return out
+
+
+def _reading(reading: Reading, done: set[str]) -> list[str]:
+    """A reading's lines, with a warning where the table's cells are not those it read."""
+    out = ["Reading:", "", reading.text, ""]
+    if done != set(reading.cells):
+        new, gone = sorted(done - reading.cells), sorted(reading.cells - done)
+        parts = [f"the table now also has {', '.join(new)}"] if new else []
+        parts += [f"{', '.join(gone)} no longer done"] if gone else []
+        out += [f"> This reading was written for other cells than the table's: "
+                f"{'; '.join(parts)}.", ""]  # fmt: skip
+    return out
+
+
+def render_markdown(
+    profile: Profile,
+    experiments: Sequence[str],
+    results: SuiteResults,
+    readings: dict[str, Reading] | None = None,
+) -> str:
+    """``docs/results.md``: one section per experiment, each with its hand-written reading
+    from ``readings`` where there is one (flagged when the table has other cells than the
+    reading was written for)."""
+    readings = readings or {}
     out = [
         f"# Benchmarks suite: profile `{profile.name}`",
         "",
@@ -351,37 +485,12 @@ def render_markdown(profile: Profile, experiments: Sequence[str], results: Suite
         "",
     ]
     for name in experiments:
-        exp = EXPERIMENTS[name]
         rows = profile.experiment_rows(name)
-        out += [f"## {exp.title}", "", _header(results, rows), ""]
-        if not any(results.seeds(r) for r in rows):
-            out += ["Rows: " + ", ".join(ROWS[r].label for r in rows) + ".", ""]
-            continue
-        if name == "distractors":
-            out += [distractor_table(results, rows), ""]
-            continue
-        if name == "explanations":
-            out += [explanation_table(results, rows), ""]
-            attributed = [r for r in ROWS if ROWS[r].grad_cam and results.seeds(r)]
-            cams = grad_cam_table(results, attributed, rows[0])
-            if cams:
-                out += ["Pixel attributions (Grad-CAM on the last ResNet stage, target: the "
-                        "executed action chunk projected on itself) against the kept "
-                        "sub-graph; relevant = the instruction's objects, robot and gripper:",
-                        "", cams, ""]  # fmt: skip
-            for row in rows[:1]:
-                table = top_nodes_table(results, row)
-                if table:
-                    out += [f"Five most relevant nodes per task, {ROWS[row].label}, seed "
-                            f"{results.seeds(row)[0]}:", "", table, ""]  # fmt: skip
-            continue
-        out += [success_table(results, rows), ""]
-        lines = _comparisons(results, COMPARISONS.get(name, ()))
-        if lines:
-            out += ["Paired differences:", "", *lines, ""]
-        notes = [f"- {ROWS[r].label}: {ROWS[r].note}" for r in rows if ROWS[r].note]
-        if notes:
-            out += ["Rows:", "", *notes, ""]
+        out += [f"## {EXPERIMENTS[name].title}", "", _header(results, rows), ""]
+        out += _experiment(name, rows, results)
+        if name in readings:
+            done = {f"{r}/seed{s}" for r in rows for s in results.seeds(r)}
+            out += _reading(readings[name], done)
     return "\n".join(out).rstrip() + "\n"
 
 
@@ -485,7 +594,8 @@ def write_report(
     else:  # another run's results: its report stays beside them
         doc = doc or Path(results_dir) / "results.md"
         figures = figures or Path(results_dir) / "figures"
-    text = render_markdown(profile, experiments, results)
+    readings = load_readings(Path(results_dir) / READINGS)
+    text = render_markdown(profile, experiments, results, readings)
     figs = []
     for name in experiments:
         if name in ("explanations",):

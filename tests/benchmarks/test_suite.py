@@ -367,6 +367,40 @@ def test_report_tables_carry_episodes_and_intervals(tmp_path: Path) -> None:
     assert summary["experiments"]["main"]["success"]["sir_l1"]["n"] == interval.n
 
 
+def test_readings_go_under_their_tables_and_say_when_the_table_moved_on(tmp_path: Path) -> None:
+    data = _fixture(tmp_path / "res", tmp_path / "root")
+    main_cells = sorted(n for n in data if n.split("/")[0] in profiles.EXPERIMENTS["main"].rows)
+    readings = tmp_path / "res" / report.READINGS
+    readings.write_text(
+        "## main\n"
+        f"cells: {' '.join(main_cells)}\n\nSIR above Image here.\n\n"
+        "## distractors\ncells: image/seed0\n\nImage drops.\n"
+    )
+    got = report.load_readings(readings)
+    assert got["main"] == report.Reading(frozenset(main_cells), "SIR above Image here.")
+    doc = report.write_report(
+        QUICK, ["main", "distractors"], tmp_path / "res", doc=tmp_path / "results.md",
+        figures=tmp_path / "fig",
+    )  # fmt: skip
+    text = doc.read_text()
+    main, distractors = text.split("## Unseen distractor objects")
+    assert "SIR above Image here." in main and "Image drops." in distractors
+    assert "written for other cells" not in main  # the cells it read are the table's
+    assert "written for other cells than the table's: the table now also has" in distractors
+    assert report.load_readings(tmp_path / "none.md") == {}
+    for bad, match in (
+        ("## mian\ncells: sir_l1/seed0\n", r"readings\.md:1: unknown experiment 'mian'"),
+        ("## main\nSIR wins\n", r"readings\.md:2: a reading starts with 'cells: "),
+        ("## main\ncells: sir/seed0\n", r"readings\.md:2: 'sir/seed0' is not a cell"),
+        ("## main\n", r"the reading of 'main' has no 'cells:' line"),
+        ("intro\n## main\ncells: sir_l1/seed0\n", r"readings\.md:1: text before the first"),
+        ("## main\ncells: sir_l1/seed0\n## main\ncells: sir_l1/seed0\n", "has a reading alr"),
+    ):
+        readings.write_text(bad)
+        with pytest.raises(ValueError, match=match):
+            report.load_readings(readings)
+
+
 def test_report_refuses_foreign_files(tmp_path: Path) -> None:
     _fixture(tmp_path / "res", tmp_path / "root")
     with pytest.raises(ValueError, match=r"a cell of profile 'quick', not 'smoke'"):
