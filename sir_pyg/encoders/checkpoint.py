@@ -19,6 +19,7 @@ strictly and returns it frozen (``eval()``, no gradients).
 
 from __future__ import annotations
 
+import importlib
 import math
 import os
 import tempfile
@@ -33,6 +34,10 @@ from sir_pyg.encoders import crop_decoder, pointnet, resnet8, resnet18  # noqa: 
 from sir_pyg.encoders._registry import ENCODER_REGISTRY, build_module, module_spec
 
 __all__ = ["atomic_torch_save", "load_encoder", "read_checkpoint", "save_encoder"]
+
+#: Registered classes whose modules import this one (a top-level import would be a cycle):
+#: imported when a checkpoint names them.
+_LAZY_CLASSES = {"InstanceSegmenter": "sir_pyg.encoders.instance_segmenter"}
 
 _RESERVED = ("class", "config", "sir_pyg_version")
 
@@ -202,8 +207,10 @@ def load_encoder(
         expected = expected_class if isinstance(expected_class, str) else expected_class.__name__
         if name != expected:
             raise ValueError(f"encoder checkpoint '{path}' holds a {name}, expected {expected}")
+    if name not in ENCODER_REGISTRY and name in _LAZY_CLASSES:
+        importlib.import_module(_LAZY_CLASSES[name])
     if name not in ENCODER_REGISTRY:
-        known = ", ".join(sorted(ENCODER_REGISTRY))
+        known = ", ".join(sorted({*ENCODER_REGISTRY, *_LAZY_CLASSES}))
         raise ValueError(
             f"encoder checkpoint '{path}' names an unknown encoder class {name!r} (known: {known})"
         )

@@ -4,6 +4,9 @@ and the checkpoint round trip with its label-set refusal."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 import torch
 
@@ -204,6 +207,22 @@ def test_checkpoint_round_trip(tmp_path):
         back.segment(rgb, depth).probability, net.segment(rgb, depth).probability
     )
     assert "InstanceSegmenter(arch='lraspp_mobilenet_v3_small', labels=4 + background" in repr(back)
+
+
+def test_load_encoder_knows_the_segmenter_without_importing_its_module(tmp_path):
+    path = save_segmenter(InstanceSegmenter(LABELS, image_size=(32, 48)), tmp_path / "seg.pt")
+    # a fresh interpreter: only sir_pyg.encoders is imported, as a user of load_encoder would
+    code = (
+        "import sys; from sir_pyg.encoders import load_encoder\n"
+        "assert 'sir_pyg.encoders.instance_segmenter' not in sys.modules\n"
+        f"net = load_encoder({str(path)!r}, 'InstanceSegmenter')\n"
+        "print(type(net).__name__, list(net.labels))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=False, timeout=120
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == f"InstanceSegmenter {list(LABELS)}"
 
 
 def test_a_checkpoint_with_another_label_set_is_refused(tmp_path):
