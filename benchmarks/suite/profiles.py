@@ -281,16 +281,18 @@ PROFILES: dict[str, Profile] = {
         ),
         Profile(
             "quick",
-            tasks=QUICK_TASKS, demos_per_task=20, epochs=8, image_epochs=6, episodes=8,
+            tasks=QUICK_TASKS, demos_per_task=20, epochs=16, image_epochs=6, episodes=8,
             seeds=(0, 1), experiments=_ALL,
             rows={"features": ("label_box", "sir_l1", "fusion", "points", "pointcloud")},
             overrides=("--data.init_args.stride", "2"),
             horizons={"lift": 120, "stack": 220, "place": 220, "topple": 100},
             description=(
                 "the 2-core CPU profile: 20 demos per task with every second frame as a "
-                "training window (neighbouring frames are near-duplicates), 8 epochs (6 for "
-                "image rows); evaluation horizons about twice the expert's mean episode "
-                "(lift 46, stack 85, place 96, topple 39 steps) and above its longest"
+                "training window (neighbouring frames are near-duplicates), 16 epochs "
+                "(~1,950 steps of 64: what a 45-minute cell leaves for training beside its "
+                "evaluation; 8 epochs left SIR (BCE) at 1 of 61 episodes), 6 for image rows; "
+                "evaluation horizons about twice the expert's mean episode (lift 46, stack "
+                "85, place 96, topple 39 steps) and above its longest"
             ),
         ),
         Profile(
