@@ -49,8 +49,9 @@ class Row:
         label: the row's name in the tables (the paper's where it has one).
         configs: ``conf/`` files stacked after the suite's base, in order.
         overrides: further ``lightning fit`` arguments (``("--key", "value", ...)``).
-        kind: ``"graph"``, ``"image"`` or ``"pointcloud"`` (image rows may train fewer
-            epochs: :attr:`Profile.image_epochs`).
+        kind: ``"graph"``, ``"image"`` or ``"pointcloud"`` (image and point-cloud rows
+            may train fewer epochs, :attr:`Profile.image_epochs`, and image rows take
+            :attr:`Profile.image_overrides`).
         note: what the row changes, for the tables' legend.
         evaluated_from: for a row that trains nothing: the row whose checkpoints it
             evaluates with other scene-graph settings (:data:`PREDICTED_EVALUATION`), in
@@ -181,14 +182,17 @@ class Profile:
         name: ``smoke``, ``quick`` or ``paper``.
         tasks: the instructions (task ids); one multi-task policy per row is trained on all.
         demos_per_task: scripted-expert demos per task.
-        epochs: training epochs of graph and point-cloud rows.
-        image_epochs: training epochs of image rows.
+        epochs: training epochs of graph rows.
+        image_epochs: training epochs of image and point-cloud rows (the dense baselines,
+            whose training steps cost several times a graph row's).
         episodes: evaluation episodes per (task, training seed, distractor setting).
         seeds: training seeds (the paper's protocol: two).
         experiments: the experiments ``run`` runs by default.
         rows: experiment → rows run in this profile, where a profile runs fewer than the
             experiment has.
         overrides: ``lightning fit`` arguments of every cell (batch size, pre-training).
+        image_overrides: further ``lightning fit`` arguments of image rows (a lower
+            resolution). (default: none)
         eval_workers: rollout processes per cell.
         cell_timeout: seconds a cell's training may take before it is recorded as failed.
         horizons: evaluation control steps per episode by family or task id, over the
@@ -207,6 +211,7 @@ class Profile:
     experiments: tuple[str, ...]
     rows: dict[str, tuple[str, ...]] = field(default_factory=dict)
     overrides: tuple[str, ...] = ()
+    image_overrides: tuple[str, ...] = ()
     eval_workers: int = 2
     cell_timeout: float = 2700.0
     horizons: dict[str, int] = field(default_factory=dict)
@@ -281,16 +286,19 @@ PROFILES: dict[str, Profile] = {
         ),
         Profile(
             "quick",
-            tasks=QUICK_TASKS, demos_per_task=20, epochs=16, image_epochs=6, episodes=8,
+            tasks=QUICK_TASKS, demos_per_task=20, epochs=16, image_epochs=3, episodes=8,
             seeds=(0, 1), experiments=_ALL,
             rows={"features": ("label_box", "sir_l1", "fusion", "points", "pointcloud")},
             overrides=("--data.init_args.stride", "2"),
+            image_overrides=("--model.init_args.image.resize", "64"),
             horizons={"lift": 120, "stack": 220, "place": 220, "topple": 100},
             description=(
                 "the 2-core CPU profile: 20 demos per task with every second frame as a "
                 "training window (neighbouring frames are near-duplicates), 16 epochs "
                 "(~1,950 steps of 64: what a 45-minute cell leaves for training beside its "
-                "evaluation; 8 epochs left SIR (BCE) at 1 of 61 episodes), 6 for image rows; "
+                "evaluation; 8 epochs left SIR (BCE) at 1 of 61 episodes); image and point-"
+                "cloud rows 3 epochs, image rows at 64 x 64 (ResNet18 steps cost ~40x a graph "
+                "row's at 128 x 128, the point cloud's ~6x); "
                 "evaluation horizons about twice the expert's mean episode (lift 46, stack "
                 "85, place 96, topple 39 steps) and above its longest"
             ),

@@ -466,7 +466,13 @@ def render_markdown(
         "",
         f"Profile: {len(profile.tasks)} instructions ({', '.join(profile.tasks)}); "
         f"{profile.demos_per_task} demos per task; {profile.epochs} epochs "
-        f"({profile.image_epochs} for image rows); training seeds {list(profile.seeds)}; "
+        f"({profile.image_epochs} for image and point-cloud rows"
+        + (
+            f"; image rows with `{' '.join(profile.image_overrides)}`"
+            if profile.image_overrides
+            else ""
+        )
+        + f"); training seeds {list(profile.seeds)}; "
         f"{profile.episodes} evaluation episodes per (task, seed, distractor setting), "
         "evaluation seeds disjoint from the collection's, the same for every row; "
         + (

@@ -71,7 +71,7 @@ def _fit_args(profile: Profile, row_name: str, seed: int) -> list[str]:
     args: list[str] = []
     for cfg in configs:
         args += ["-c", cfg]
-    epochs = profile.image_epochs if row.kind == "image" else profile.epochs
+    epochs = profile.image_epochs if row.kind in ("image", "pointcloud") else profile.epochs
     args += [
         "--seed_everything", str(seed),
         "--trainer.default_root_dir", f"cells/{row_name}/seed{seed}",
@@ -80,6 +80,7 @@ def _fit_args(profile: Profile, row_name: str, seed: int) -> list[str]:
         "--collect.tasks", json.dumps(list(profile.tasks)),
         "--collect.demos_per_task", str(profile.demos_per_task),
         *profile.overrides,
+        *(profile.image_overrides if row.kind == "image" else ()),
         *row.overrides,
     ]  # fmt: skip
     return args

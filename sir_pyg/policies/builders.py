@@ -77,6 +77,7 @@ def build_encoder(
             weights=s.weights,
             backbone=s.backbone,
             pretrained=s.pretrained,
+            resize=s.resize,
         )
 
     def points_encoder() -> PointCloudObservationEncoder:

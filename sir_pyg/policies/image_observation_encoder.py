@@ -14,6 +14,7 @@ import os
 from typing import Any, Literal, get_args
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torchvision.models import ResNet18_Weights, resnet18
 
@@ -111,6 +112,11 @@ class ImageObservationEncoder(ObservationEncoder):
             :class:`~sir_pyg.encoders.ResNet8`, e.g. ``data/encoders/crop_resnet8.pt``);
             required by, and only accepted with, :obj:`backbone="crop_encoder"`.
             (default: :obj:`None`)
+        resize (int, optional): Resample each normalised image to :obj:`resize` ×
+            :obj:`resize` (bilinear, antialiased) before the backbone: a lower resolution
+            for budgets where the ResNet's cost at the camera's resolution is too high
+            (the ResNet18's work falls with the pixel count). ``None`` keeps the camera's
+            resolution. (default: :obj:`None`)
 
     Shapes:
         - **input:** batch field ``image`` :math:`(B, V, 3, H, W)` uint8 (RGB, top row
@@ -137,8 +143,13 @@ class ImageObservationEncoder(ObservationEncoder):
         weights: str | ResNet18_Weights | None = None,
         backbone: Backbone = "resnet18",
         pretrained: str | os.PathLike[str] | None = None,
+        resize: int | None = None,
     ) -> None:
         super().__init__()
+        if resize is not None and (
+            isinstance(resize, bool) or not isinstance(resize, int) or resize < 16
+        ):
+            raise ValueError(f"`resize` must be an int >= 16 or None, got {resize!r}")
         for name, value in (("out_channels", out_channels), ("num_views", num_views)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"`{name}` must be a positive int, got {value!r}")
@@ -174,6 +185,7 @@ class ImageObservationEncoder(ObservationEncoder):
         self.backbone_name = backbone
         self.pretrained = None if pretrained is None else str(pretrained)
         self.weights = _resolve_weights(weights)
+        self.resize = resize
 
         stage_channels: tuple[int, ...]
         self.embed: nn.Module
@@ -244,6 +256,11 @@ class ImageObservationEncoder(ObservationEncoder):
             check_finite("goal", goal)
             film_goal = goal.to(self.mean.dtype).repeat_interleave(v, dim=0)
         x = self.normalize(image.flatten(0, 1))
+        if self.resize is not None and tuple(x.shape[-2:]) != (self.resize, self.resize):
+            x = F.interpolate(
+                x, size=(self.resize, self.resize), mode="bilinear", antialias=True,
+                align_corners=False,
+            )  # fmt: skip
         tokens = self.proj(self.backbone(x, film_goal)).view(b, v, self.out_channels)
         return ObservationEncoding(tokens=tokens, aux_loss=tokens.new_zeros(()))
 
@@ -254,9 +271,10 @@ class ImageObservationEncoder(ObservationEncoder):
             start = f"weights={weights}"
         else:
             start = f"backbone={self.backbone_name!r}, pretrained={self.pretrained!r}"
+        resize = "" if self.resize is None else f", resize={self.resize}"
         return (
             f"{self.__class__.__name__}(out_channels={self.out_channels}, "
-            f"num_views={self.num_views}, film={self.film}{film}, {start})"
+            f"num_views={self.num_views}, film={self.film}{film}, {start}{resize})"
         )
 
 

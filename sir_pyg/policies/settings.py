@@ -293,6 +293,9 @@ class ImageEncoderSettings(_Settings):
             from (e.g. ``data/encoders/crop_resnet8.pt``; the pre-training stage trains a
             missing one, see :func:`~sir_pyg.pipeline.pretrain.pretrain_encoders`);
             required by ``crop_encoder``, refused with ``resnet18``. (default: ``None``)
+        resize (int, optional): Resample the camera images to ``resize`` × ``resize``
+            before the backbone (a lower resolution for small budgets); ``None`` keeps the
+            camera's. (default: ``None``)
     """
 
     key: ClassVar[str] = "model.image"
@@ -301,10 +304,13 @@ class ImageEncoderSettings(_Settings):
     weights: str | None = None
     backbone: ImageBackbone = "resnet18"
     pretrained: str | None = None
+    resize: int | None = None
 
     def __post_init__(self) -> None:
         name = self._name
         _check_int(name("out_channels"), self.out_channels, 1)
+        if self.resize is not None:
+            _check_int(name("resize"), self.resize, 16)
         _check_choice(name("backbone"), self.backbone, get_args(ImageBackbone))
         if self.weights is not None:
             from torchvision.models import ResNet18_Weights

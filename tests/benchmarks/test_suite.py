@@ -75,6 +75,28 @@ def test_unknown_names_are_refused_by_name() -> None:
     profiles.Profile("x", horizons={"lift_red_cube": 50, "stack": 9}, **sizes)  # type: ignore[arg-type]
 
 
+def test_dense_baselines_train_fewer_epochs_and_image_rows_at_the_profiles_resolution(
+    tmp_path: Path,
+) -> None:
+    cells = {c.spec.name: c.spec for c in runner.plan_cells(QUICK, ["features", "main"], tmp_path)}
+
+    def arg(name: str, key: str) -> str | None:
+        args = list(cells[name].fit_args)
+        return args[args.index(key) + 1] if key in args else None
+
+    assert QUICK.image_overrides and QUICK.image_epochs < QUICK.epochs
+    for name, epochs, resized in (
+        ("image/seed0", QUICK.image_epochs, True),
+        ("pointcloud/seed0", QUICK.image_epochs, False),
+        ("sir_l1/seed0", QUICK.epochs, False),
+    ):
+        assert arg(name, "--trainer.max_epochs") == str(epochs), name
+        assert (arg(name, QUICK.image_overrides[0]) == QUICK.image_overrides[1]) is resized, name
+    # the row's own overrides come last, so a row can still set its own resolution
+    args = list(cells["image/seed0"].fit_args)
+    assert args.index(QUICK.image_overrides[0]) > args.index("--data.init_args.stride")
+
+
 def test_horizons_are_part_of_a_cells_plan(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     cells = runner.plan_cells(QUICK, ["main"], tmp_path)
     (quick,) = [c for c in cells if c.spec.name == "sir_bce/seed0"]

@@ -69,6 +69,29 @@ def test_uint8_images_are_imagenet_normalised():
     assert torch.allclose(x[0, :, 0, 0], want)
 
 
+def test_resize_feeds_the_backbone_the_resampled_image():
+    img = torch.randint(0, 256, (B, V, 3, 32, 32), dtype=torch.uint8)
+    small = make(resize=16).eval()
+    seen: list[tuple[int, ...]] = []
+    small.stem.register_forward_hook(lambda m, i, o: seen.append(tuple(i[0].shape)))
+    with torch.no_grad():
+        tokens = small({c.IMAGE: img}, goals()).tokens
+        # the same network on the images resampled by hand gives the same tokens
+        x = small.normalize(img.flatten(0, 1))
+        x = torch.nn.functional.interpolate(x, size=(16, 16), mode="bilinear", antialias=True)
+        want = small.proj(small.backbone(x)).view(B, V, 16)
+        # images already at the size pass unchanged
+        same = small({c.IMAGE: img[..., :16, :16]}, goals()).tokens
+        plain = make().eval()({c.IMAGE: img[..., :16, :16]}, goals()).tokens
+    assert seen[0] == (B * V, 3, 16, 16)
+    torch.testing.assert_close(tokens, want)
+    torch.testing.assert_close(same, plain)  # same seed, same weights
+    assert "resize=16" in repr(small) and "resize" not in repr(make())
+    for bad in (8, 0, True, 32.0):
+        with pytest.raises(ValueError, match=r"`resize` must be an int >= 16 or None"):
+            make(resize=bad)
+
+
 def test_permuting_views_permutes_tokens():
     enc = make().eval()
     img = images()

@@ -103,6 +103,7 @@ REFUSED = [
         r"model\.graph\.scorer_heads must divide scorer_hidden_channels \(30\), got 4",
     ),
     (ImageEncoderSettings, {"out_channels": 0}, r"model\.image\.out_channels .*got 0"),
+    (ImageEncoderSettings, {"resize": 8}, r"model\.image\.resize must be an int >= 16, got 8"),
     (ImageEncoderSettings, {"weights": "IMAGENET"}, r"model\.image\.weights .*'IMAGENET'"),
     (ImageEncoderSettings, {"backbone": "vgg"}, r"model\.image\.backbone must be one of .*'vgg'"),
     (
@@ -272,6 +273,9 @@ def test_build_policy_takes_the_typed_settings() -> None:
     assert isinstance(build_head("diffusion", 16, 7, 4), DiffusionHead)
     image = build_encoder("image_film", 0, 0, 8, ["a"], image=ImageEncoderSettings(out_channels=8))
     assert isinstance(image, ImageObservationEncoder) and image.film and image.out_channels == 8
+    assert image.resize is None
+    small = build_encoder("image", 0, 0, 8, ["a"], image=ImageEncoderSettings(resize=64))
+    assert isinstance(small, ImageObservationEncoder) and small.resize == 64
 
 
 def test_build_encoder_passes_the_crop_encoder_backbone(tmp_path: Any) -> None:
