@@ -108,6 +108,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.rows:
         cells = runner.select_rows(cells, [r.strip() for r in args.rows.split(",") if r.strip()])
     if args.command == "status":
+        runner.adopt_exported(cells, results)
         print(status_table(cells))
         return 0
     if args.command == "run":

@@ -29,6 +29,7 @@ from benchmarks.suite.cells import (
     DONE,
     FIT_DONE,
     REPO,
+    SPEC,
     Cell,
     CellSpec,
     atomic_write_json,
@@ -416,6 +417,40 @@ def export_metrics(cell: Cell, results: Path) -> Path:
     return out
 
 
+def adopt_exported(cells: Sequence[Cell], results: Path) -> list[Cell]:
+    """Mark done the cells whose exported metrics (``<results>/<row>_seed<k>.json``, kept in
+    git) answer their current spec: a fresh clone has the results but not ``runs/``, and a
+    finished cell is never recomputed. A file whose fingerprint differs is left alone (the
+    cell runs again and replaces it).
+
+    Returns:
+        the cells adopted.
+
+    Raises:
+        ValueError: an exported file is not a cell's metrics (the message names it).
+        CellConfigError: the cell's directory was made with another config.
+    """
+    adopted = []
+    for cell in cells:
+        out = results / f"{cell.spec.row}_seed{cell.spec.seed}.json"
+        if cell.path(DONE).exists() or not out.is_file():
+            continue
+        metrics = read_json(out)
+        if not isinstance(metrics, dict) or "fingerprint" not in metrics:
+            raise ValueError(f"{out}: not a cell's metrics (no 'fingerprint')")
+        if metrics["fingerprint"] != cell.spec.fingerprint():
+            continue
+        cell.check_spec()
+        cell.dir.mkdir(parents=True, exist_ok=True)
+        if not cell.path(SPEC).exists():
+            atomic_write_json(
+                cell.path(SPEC), {**cell.spec.to_dict(), "fingerprint": cell.spec.fingerprint()}
+            )
+        atomic_write_json(cell.path(DONE), metrics)
+        adopted.append(cell)
+    return adopted
+
+
 # -- many cells --------------------------------------------------------------------------------
 def _child_env() -> dict[str, str]:
     env = {**os.environ}
@@ -604,6 +639,7 @@ def run_cells(
     from sir_pyg.progress import progress_bar
 
     launcher = launcher or LocalLauncher()
+    adopt_exported(cells, results)
     for cell in cells:
         cell.check_spec()
         if not cell.path("spec.json").exists():

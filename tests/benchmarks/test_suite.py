@@ -294,6 +294,31 @@ def test_runs_resume_cell_by_cell_and_retry_only_failures(tmp_path: Path) -> Non
     assert again.ran == ["sir_bce/seed0"]
 
 
+def test_a_fresh_clone_takes_the_exported_results_of_unchanged_cells(tmp_path: Path) -> None:
+    cells = runner.plan_cells(SMOKE, ["main"], tmp_path / "root")
+    results = tmp_path / "results"
+    runner.run_cells(cells, results, FakeLauncher(), progress=False)
+    exported = {p.name: p.read_bytes() for p in results.iterdir()}
+    # The clone: the same results in git, no run directory; one cell's config has changed.
+    clone = runner.plan_cells(SMOKE, ["main"], tmp_path / "clone")
+    stale = json.loads((results / "sir_bce_seed0.json").read_text())
+    stale["fingerprint"] = "0" * 16
+    atomic_write_json(results / "sir_bce_seed0.json", stale)
+    launcher = FakeLauncher()
+    runner.run_cells(clone, results, launcher, progress=False)
+    assert launcher.ran == ["sir_bce/seed0"]  # only the cell whose results are stale
+    for cell in clone:
+        assert cell.state() == "done" and cell.stored_spec() == cell.spec
+    assert (results / "sir_l1_seed0.json").read_bytes() == exported["sir_l1_seed0.json"]
+    assert json.loads((results / "sir_bce_seed0.json").read_text())["fingerprint"] == (
+        clone[-1].spec.fingerprint()
+    )
+
+    (results / "image_seed0.json").write_text('{"row": "image"}')
+    with pytest.raises(ValueError, match=r"image_seed0\.json: not a cell's metrics"):
+        runner.adopt_exported(runner.plan_cells(SMOKE, ["main"], tmp_path / "other"), results)
+
+
 def test_inside_a_cell_a_finished_training_is_not_repeated(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
