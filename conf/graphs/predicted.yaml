@@ -11,7 +11,9 @@ data:
       segmenter: data/encoders/segmenter.pt
       min_confidence: 0.5  # predicted instances below this mean probability are dropped
 segmenter:
-  # every 8th step: on the suite's 120 demos (12 instructions) about the ~2,000 views that
-  # 15 epochs fit into the 20-minute budget on 2 cores (docs/benchmarks.md, "Segmenter")
+  # every 8th step, at most 1,200 steps (2,400 views of two cameras): the ~2,000 views that
+  # 15 epochs fit into the 20-minute budget on 2 cores (docs/benchmarks.md, "Segmenter");
+  # a larger demo file is read at a wider stride (16 on the suite's 240 demos) instead
   every: 8
+  max_frames: 1200
   epochs: 15

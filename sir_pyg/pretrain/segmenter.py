@@ -76,6 +76,11 @@ class SegmentationFrames(Dataset):
         labels (list[str], optional): The label names, in class order.
             (default: :obj:`None`, from the file)
         progress (bool, optional): Show a progress bar while reading. (default: :obj:`True`)
+        max_frames (int, optional): Demo steps read at most (each gives one view per
+            camera): where :obj:`every` would give more, the stride grows to the smallest
+            multiple ``k·every`` that fits, so every demo still contributes and the
+            training cost stays bounded as the file grows. :attr:`every` holds the stride
+            used. (default: :obj:`None`, no bound)
 
     Attributes:
         rgb: ``[M, H, W, 3]`` uint8.
@@ -102,10 +107,13 @@ class SegmentationFrames(Dataset):
         every: int = 10,
         labels: Sequence[str] | None = None,
         progress: bool = True,
+        max_frames: int | None = None,
     ) -> None:
         self.path = check_demo_file(path, type(self).__name__)
         self.cameras = list(cameras) if cameras is not None else None
-        self.every = check_every(every)
+        check_every(every)
+        if max_frames is not None:
+            _positive("max_frames", max_frames)
         fixed = labels is not None
         names: list[str] = list(labels) if labels is not None else []
         if fixed and (not names or len(set(names)) != len(names)):
@@ -119,7 +127,14 @@ class SegmentationFrames(Dataset):
         cams: list[str] = []
         with DemoReader(self.path) as reader:
             self.demos = list(reader.demo_keys)
-            total = sum(len(range(0, reader.num_steps(d), every)) for d in self.demos)
+            lengths = [reader.num_steps(d) for d in self.demos]
+            stride = every
+            while max_frames is not None and sum(len(range(0, n, stride)) for n in lengths) > (
+                max_frames
+            ):
+                stride += every
+            self.every = every = stride
+            total = sum(len(range(0, n, every)) for n in lengths)
             bar = progress_bar(total, "segmenter frames", unit="frame", enabled=progress)
             try:
                 for i, demo in enumerate(self.demos):
@@ -227,6 +242,9 @@ class SegmenterTraining:
 
     Args:
         every: use every ``every``-th demo step. (default: ``5``)
+        max_frames: demo steps used at most; a larger file is read at a stride of
+            ``k·every`` (:class:`SegmentationFrames`), so the training time stays within
+            its budget. (default: ``None``, no bound)
         epochs: passes over the training views. (default: ``15``)
         batch_size: views per step. (default: ``16``)
         lr: AdamW peak learning rate. (default: ``3e-3``)
@@ -247,6 +265,7 @@ class SegmenterTraining:
     """
 
     every: int = 5
+    max_frames: int | None = None
     epochs: int = 15
     batch_size: int = 16
     lr: float = 3e-3
@@ -264,6 +283,8 @@ class SegmenterTraining:
     def __post_init__(self) -> None:
         for name in ("every", "epochs", "batch_size"):
             _positive(name, getattr(self, name))
+        if self.max_frames is not None:
+            _positive("max_frames", self.max_frames)
         for name in ("lr", "max_depth"):
             _positive(name, getattr(self, name), float)
         for name in ("weight_decay", "warmup_fraction", "val_fraction"):
@@ -436,7 +457,9 @@ def train_segmenter(
     record = _record(settings, cameras, labels)
     if _check_existing(target, record):
         return target
-    data = SegmentationFrames(data_path, cameras, settings.every, labels, progress)
+    data = SegmentationFrames(
+        data_path, cameras, settings.every, labels, progress, max_frames=settings.max_frames
+    )
     used = sorted(set(data.demo_index.tolist()))
     train_demos, val_demos = split_demos(
         [data.demos[i] for i in used], settings.val_fraction, settings.seed
@@ -538,6 +561,7 @@ def train_segmenter(
             "train_demos": len(train_demos),
             "val_demos": len(val_demos),
             "views": len(data),
+            "every": data.every,
             "image_size": list(data.image_size),
             "cameras": data.camera_names,
         },

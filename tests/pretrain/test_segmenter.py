@@ -71,6 +71,30 @@ def test_frames_with_given_labels(tiny_demo_file: Path):
         SegmentationFrames(tiny_demo_file.parent / "none.hdf5", progress=False)
 
 
+def test_a_frame_budget_widens_the_stride_and_keeps_every_demo(tiny_demo_file: Path):
+    full = SegmentationFrames(tiny_demo_file, every=2, progress=False)
+    per_demo = len(range(0, TINY_STEPS, 2))
+    assert full.every == 2 and len(full) == TINY_DEMOS * per_demo * 2
+    budget = TINY_DEMOS * per_demo // 2
+    data = SegmentationFrames(tiny_demo_file, every=2, max_frames=budget, progress=False)
+    # The smallest multiple of 2 whose steps fit the budget; every demo still gives views.
+    fits = [
+        k
+        for k in range(2, TINY_STEPS + 2, 2)
+        if TINY_DEMOS * len(range(0, TINY_STEPS, k)) <= budget
+    ]
+    stride = fits[0]
+    assert data.every == stride > 2
+    assert len(data) == TINY_DEMOS * len(range(0, TINY_STEPS, stride)) * 2 <= 2 * budget
+    assert sorted(set(data.demo_index.tolist())) == list(range(TINY_DEMOS))
+    assert set(data.steps.tolist()) == set(range(0, TINY_STEPS, stride))
+    assert f"every={stride}" in repr(data)
+    unbounded = SegmentationFrames(tiny_demo_file, every=2, max_frames=10**6, progress=False)
+    assert unbounded.every == 2 and torch.equal(unbounded.target, full.target)
+    with pytest.raises(ValueError, match=r"max_frames must be a positive int, got 0"):
+        SegmentationFrames(tiny_demo_file, max_frames=0, progress=False)
+
+
 def test_a_name_given_to_two_instances_is_refused(tmp_path: Path):
     obs = tiny_observation(0, 0)
     twice = dataclasses.replace(obs, id_to_name={**obs.id_to_name, 5: "cube_0"})
@@ -91,6 +115,7 @@ def test_settings_are_checked():
         ({"val_fraction": 1.0}, "val_fraction"),
         ({"flip": "yes"}, "flip"),
         ({"seed": -1}, "seed"),
+        ({"max_frames": 0}, "max_frames"),
     ):
         with pytest.raises(ValueError, match=rf"segmenter\.{key}"):
             SegmenterTraining(**kwargs)
@@ -108,6 +133,7 @@ def test_training_runs_end_to_end_and_records_its_settings(trained: Path, tiny_d
     assert meta["training"]["settings"] == dataclasses.asdict(TINY)
     assert meta["training"]["cameras"] is None and meta["training"]["labels"] is None
     assert meta["data"]["views"] == 12 and meta["data"]["image_size"] == [48, 48]
+    assert meta["data"]["every"] == TINY.every  # no frame budget
     assert meta["steps"] == 2 * 3
     assert set(meta["val_iou"]) <= set(NAMES) and 0 <= meta["val_miou"] <= 1
     assert not resume_path(trained).exists()
