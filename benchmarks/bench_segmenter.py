@@ -148,6 +148,9 @@ def main() -> None:
     defaults = SegmenterTraining()
     parser.add_argument("--epochs", type=int, default=defaults.epochs)
     parser.add_argument("--every", type=int, default=defaults.every)
+    parser.add_argument(
+        "--max-frames", type=int, default=defaults.max_frames, help="demo steps at most"
+    )
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument("--arch", choices=SEGMENTER_ARCHS, default=defaults.arch)
     parser.add_argument("--stem-stride", type=int, choices=(1, 2), default=defaults.stem_stride)
@@ -167,6 +170,7 @@ def main() -> None:
         defaults,
         epochs=args.epochs,
         every=args.every,
+        max_frames=args.max_frames,
         batch_size=args.batch_size,
         arch=args.arch,
         stem_stride=args.stem_stride,
