@@ -50,7 +50,8 @@ class Row:
         configs: ``conf/`` files stacked after the suite's base, in order.
         overrides: further ``lightning fit`` arguments (``("--key", "value", ...)``).
         kind: ``"graph"``, ``"image"`` or ``"pointcloud"`` (image and point-cloud rows
-            may train fewer epochs, :attr:`Profile.image_epochs`, and image rows take
+            may train fewer epochs, :attr:`Profile.image_epochs` and
+            :attr:`Profile.pointcloud_epochs`, and image rows take
             :attr:`Profile.image_overrides`).
         note: what the row changes, for the tables' legend.
         evaluated_from: for a row that trains nothing: the row whose checkpoints it
@@ -183,8 +184,8 @@ class Profile:
         tasks: the instructions (task ids); one multi-task policy per row is trained on all.
         demos_per_task: scripted-expert demos per task.
         epochs: training epochs of graph rows.
-        image_epochs: training epochs of image and point-cloud rows (the dense baselines,
-            whose training steps cost several times a graph row's).
+        image_epochs: training epochs of image rows (the dense baselines, whose training
+            samples cost more than a graph row's).
         episodes: evaluation episodes per (task, training seed, distractor setting).
         seeds: training seeds (the paper's protocol: two).
         experiments: the experiments ``run`` runs by default.
@@ -195,6 +196,8 @@ class Profile:
             resolution). (default: none)
         eval_workers: rollout processes per cell.
         cell_timeout: seconds a cell's training may take before it is recorded as failed.
+        pointcloud_epochs: training epochs of point-cloud rows. (default: ``None``,
+            :attr:`image_epochs`)
         horizons: evaluation control steps per episode by family or task id, over the
             environments' defaults (lift 200, stack 300, place 300, topple 150). (default:
             the defaults)
@@ -214,8 +217,17 @@ class Profile:
     image_overrides: tuple[str, ...] = ()
     eval_workers: int = 2
     cell_timeout: float = 2700.0
+    pointcloud_epochs: int | None = None
     horizons: dict[str, int] = field(default_factory=dict)
     description: str = ""
+
+    def row_epochs(self, kind: str) -> int:
+        """Training epochs of a row of ``kind`` (:attr:`Row.kind`)."""
+        if kind == "image":
+            return self.image_epochs
+        if kind == "pointcloud":
+            return self.image_epochs if self.pointcloud_epochs is None else self.pointcloud_epochs
+        return self.epochs
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.experiments) - set(EXPERIMENTS))
@@ -232,7 +244,8 @@ class Profile:
                 )
         if not self.tasks or not self.seeds:
             raise ValueError(f"profile {self.name!r} needs tasks and seeds")
-        for key in ("demos_per_task", "epochs", "image_epochs", "episodes", "eval_workers"):
+        keys = ["demos_per_task", "epochs", "image_epochs", "episodes", "eval_workers"]
+        for key in keys + (["pointcloud_epochs"] if self.pointcloud_epochs is not None else []):
             value = getattr(self, key)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"profile {self.name!r}: {key} must be >= 1, got {value!r}")
@@ -286,7 +299,8 @@ PROFILES: dict[str, Profile] = {
         ),
         Profile(
             "quick",
-            tasks=QUICK_TASKS, demos_per_task=20, epochs=16, image_epochs=3, episodes=8,
+            tasks=QUICK_TASKS, demos_per_task=20, epochs=16, image_epochs=10, episodes=8,
+            pointcloud_epochs=3,
             seeds=(0, 1), experiments=_ALL,
             rows={"features": ("label_box", "sir_l1", "fusion", "points", "pointcloud")},
             overrides=("--data.init_args.stride", "2"),
@@ -296,9 +310,11 @@ PROFILES: dict[str, Profile] = {
                 "the 2-core CPU profile: 20 demos per task with every second frame as a "
                 "training window (neighbouring frames are near-duplicates), 16 epochs "
                 "(~1,950 steps of 64: what a 45-minute cell leaves for training beside its "
-                "evaluation; 8 epochs left SIR (BCE) at 1 of 61 episodes); image and point-"
-                "cloud rows 3 epochs, image rows at 64 x 64 (ResNet18 steps cost ~40x a graph "
-                "row's at 128 x 128, the point cloud's ~6x); "
+                "evaluation; 8 epochs left SIR (BCE) at 1 of 61 episodes); image rows at 64 x "
+                "64 (ResNet18 steps cost ~40x a graph row's at 128 x 128) and 10 epochs "
+                "(~2,480 steps of 32, ~30 min: 63 % of SIR's training samples; 3 epochs, 19 "
+                "%, left Image at 2 of 96 episodes); point-cloud rows 3 epochs (their steps "
+                "cost ~6x a graph row's); "
                 "evaluation horizons about twice the expert's mean episode (lift 46, stack "
                 "85, place 96, topple 39 steps) and above its longest"
             ),

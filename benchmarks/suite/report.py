@@ -466,7 +466,12 @@ def render_markdown(
         "",
         f"Profile: {len(profile.tasks)} instructions ({', '.join(profile.tasks)}); "
         f"{profile.demos_per_task} demos per task; {profile.epochs} epochs "
-        f"({profile.image_epochs} for image and point-cloud rows"
+        + (
+            f"({profile.image_epochs} for image and point-cloud rows"
+            if profile.row_epochs("pointcloud") == profile.image_epochs
+            else f"({profile.image_epochs} for image rows, {profile.row_epochs('pointcloud')} "
+            "for point-cloud rows"
+        )
         + (
             f"; image rows with `{' '.join(profile.image_overrides)}`"
             if profile.image_overrides

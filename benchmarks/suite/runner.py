@@ -72,7 +72,7 @@ def _fit_args(profile: Profile, row_name: str, seed: int) -> list[str]:
     args: list[str] = []
     for cfg in configs:
         args += ["-c", cfg]
-    epochs = profile.image_epochs if row.kind in ("image", "pointcloud") else profile.epochs
+    epochs = profile.row_epochs(row.kind)
     args += [
         "--seed_everything", str(seed),
         "--trainer.default_root_dir", f"cells/{row_name}/seed{seed}",

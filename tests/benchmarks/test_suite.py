@@ -73,6 +73,10 @@ def test_unknown_names_are_refused_by_name() -> None:
     with pytest.raises(ValueError, match=r"horizons\['lift'\] must be an int >= 1, got 0"):
         profiles.Profile("x", horizons={"lift": 0}, **sizes)  # type: ignore[arg-type]
     profiles.Profile("x", horizons={"lift_red_cube": 50, "stack": 9}, **sizes)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"pointcloud_epochs must be >= 1, got 0"):
+        profiles.Profile("x", pointcloud_epochs=0, **sizes)  # type: ignore[arg-type]
+    same = profiles.Profile("x", **sizes)  # type: ignore[arg-type]
+    assert same.row_epochs("pointcloud") == same.image_epochs  # unset: the image rows' epochs
 
 
 def test_dense_baselines_train_fewer_epochs_and_image_rows_at_the_profiles_resolution(
@@ -85,9 +89,10 @@ def test_dense_baselines_train_fewer_epochs_and_image_rows_at_the_profiles_resol
         return args[args.index(key) + 1] if key in args else None
 
     assert QUICK.image_overrides and QUICK.image_epochs < QUICK.epochs
+    assert QUICK.row_epochs("pointcloud") < QUICK.image_epochs  # its steps cost the most
     for name, epochs, resized in (
         ("image/seed0", QUICK.image_epochs, True),
-        ("pointcloud/seed0", QUICK.image_epochs, False),
+        ("pointcloud/seed0", QUICK.row_epochs("pointcloud"), False),
         ("sir_l1/seed0", QUICK.epochs, False),
     ):
         assert arg(name, "--trainer.max_epochs") == str(epochs), name
