@@ -13,6 +13,7 @@ distractors on the same task and seed.
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,7 @@ __all__ = [
     "explanations_html",
     "load_readings",
     "load_results",
+    "page_cells",
     "write_report",
 ]
 
@@ -541,43 +543,79 @@ def success_figure(results: SuiteResults, rows: Sequence[str], title: str, path:
     return True
 
 
+#: The cells a suite's explanations page was built from, as a comment in its ``<head>``.
+_PAGE_CELLS = re.compile(r"<!-- suite cells: ([^>]*?) -->")
+
+
+def page_cells(page: Path) -> list[str] | None:
+    """The cells (``row/seed<k>``) an explanations page written by :func:`explanations_html`
+    was built from; ``None`` when there is no such page or it does not say."""
+    if not Path(page).is_file():
+        return None
+    found = _PAGE_CELLS.search(Path(page).read_text(encoding="utf-8", errors="replace"))
+    return found.group(1).split() if found else None
+
+
 def explanations_html(
-    profile: Profile, root: Path, out: Path, max_timeline_episodes: int = 8
+    profile: Profile,
+    root: Path,
+    out: Path,
+    max_timeline_episodes: int = 8,
+    done: Sequence[str] = (),
 ) -> Path | None:
     """The explanations experiment as one HTML page (:func:`sir_pyg.explain.build_report`)
     from the rollouts of its rows' cells under ``root`` (the run directory; rollouts are not
     kept in git): success tables, explanation metrics, most relevant nodes, figures and a
     timeline of the first ``max_timeline_episodes`` episodes, written to ``out`` (the
     self-contained page only: its figures are inlined, the report's other files are not
-    kept). ``None`` when no cell of those rows has rollouts.
+    kept), with the cells it saw in a comment (:func:`page_cells`).
+
+    A page already at ``out`` is replaced only by one that sees every cell it saw (for a
+    page that does not say, every cell of ``done``, the finished cells as ``row/seed<k>``):
+    a fresh clone holds the committed results of cells whose rollouts stayed on another
+    machine, and a page of its own few rollouts must not overwrite the page of all of them.
+
+    Returns:
+        The page (rebuilt or kept), or ``None`` when there is none and no cell of those rows
+        has rollouts.
     """
-    import shutil
     import tempfile
 
     from benchmarks.suite.runner import ROLLOUTS
     from sir_pyg.explain.report import build_report
 
     rows = profile.experiment_rows("explanations")
-    paths = [
-        path
+    found = {
+        f"{row}/seed{seed}": path
         for row in rows
         for seed in profile.seeds
         if (path := Path(root) / "cells" / row / f"seed{seed}" / ROLLOUTS).is_file()
-    ]
-    if not paths:
+    }
+    out = Path(out)
+    if out.is_file():
+        seen = page_cells(out)
+        if not set(seen if seen is not None else done) <= set(found):
+            return out
+    if not found:
         return None
     with tempfile.TemporaryDirectory(prefix="suite_explanations_") as tmp:
         page = build_report(
-            paths,
+            list(found.values()),
             tmp,
             title=f"Benchmarks suite ({profile.name}): {EXPERIMENTS['explanations'].title}",
             max_frames_per_episode=0,
             max_timeline_episodes=max_timeline_episodes,
             dpi=60,
         )
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(page, out)
-    return Path(out)
+        html = Path(page).read_text(encoding="utf-8")
+        marker = f"<!-- suite cells: {' '.join(sorted(found))} -->"
+        if "</head>" in html:
+            html = html.replace("</head>", marker + "</head>", 1)
+        else:
+            html += marker
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(html, encoding="utf-8")
+    return out
 
 
 def write_report(
@@ -623,12 +661,23 @@ def write_report(
         )
     page = None
     if root is not None and "explanations" in experiments:
-        page = explanations_html(profile, root, figures / f"suite_{profile.name}_explanations.html")
+        rows = profile.experiment_rows("explanations")
+        done = [f"{r}/seed{k}" for (r, k) in results.cells if r in rows]
+        page = explanations_html(
+            profile, root, figures / f"suite_{profile.name}_explanations.html", done=done
+        )
+    elif (
+        "explanations" in experiments
+        and (figures / f"suite_{profile.name}_explanations.html").is_file()
+    ):
+        page = figures / f"suite_{profile.name}_explanations.html"
     if page is not None:
+        seen = page_cells(page)
         text += (
-            f"\nThe explanations experiment as one page (metrics, most relevant nodes, "
-            f"explanation graphs, sub-graph timelines): [{page.name}]"
-            f"({_relative(page, doc.parent)}).\n"
+            "\nThe explanations experiment as one page (metrics, most relevant nodes, "
+            "explanation graphs, sub-graph timelines"
+            + (f"; cells {', '.join(seen)}" if seen else "")
+            + f"): [{page.name}]({_relative(page, doc.parent)}).\n"
         )
     doc.parent.mkdir(parents=True, exist_ok=True)
     doc.write_text(text, encoding="utf-8")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -565,3 +566,45 @@ def test_local_launcher_prepares_each_rows_data_before_its_cell(
     failure = next(c for c in cells if c.spec.row == "fc_graph").failure()
     assert failure is not None and failure["stage"] == "data" and "no GL" in failure["reason"]
     assert sum(s == "done" for s in states.values()) == len(cells) - 1
+
+
+def test_the_explanations_page_of_more_cells_is_kept_when_a_clone_has_fewer_rollouts(
+    tmp_path: Path,
+) -> None:
+    """A fresh clone holds the committed results of cells whose rollouts stayed on another
+    machine: its few rollouts must not overwrite the page built from all of them."""
+    sys.path.insert(0, str(REPO / "tests" / "explain"))
+    from explain_factory import record_dict
+
+    root, page = tmp_path / "root", tmp_path / "page.html"
+
+    def rollouts(row: str, seed: int) -> None:
+        path = root / "cells" / row / f"seed{seed}" / runner.ROLLOUTS
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lines = [json.dumps(record_dict(episode_id=f"{row}{seed}{i}", model=row, seed=i))
+                 for i in range(2)]  # fmt: skip
+        path.write_text("\n".join(lines) + "\n")
+
+    rollouts("sir_l1", 0)
+    rollouts("sir_l1", 1)
+    assert report.explanations_html(QUICK, root, page) == page
+    assert report.page_cells(page) == ["sir_l1/seed0", "sir_l1/seed1"]
+    built = page.read_text()
+
+    shutil.rmtree(root)  # another machine: only a TopK cell's rollouts
+    rollouts("topk", 0)
+    assert report.explanations_html(QUICK, root, page) == page
+    assert page.read_text() == built, "the page of two SIR cells was overwritten"
+
+    rollouts("sir_l1", 0)
+    rollouts("sir_l1", 1)  # every cell the page saw, and one more: rebuilt
+    report.explanations_html(QUICK, root, page)
+    assert report.page_cells(page) == ["sir_l1/seed0", "sir_l1/seed1", "topk/seed0"]
+
+    unmarked = tmp_path / "unmarked.html"
+    unmarked.write_text("<html><head></head><body>old</body></html>")
+    assert report.page_cells(unmarked) is None
+    report.explanations_html(QUICK, root, unmarked, done=["threshold/seed0", "topk/seed0"])
+    assert "old" in unmarked.read_text(), "a done cell without rollouts here: kept"
+    report.explanations_html(QUICK, root, unmarked, done=["topk/seed0"])
+    assert report.page_cells(unmarked) == ["sir_l1/seed0", "sir_l1/seed1", "topk/seed0"]
