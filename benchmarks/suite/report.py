@@ -325,12 +325,15 @@ def _header(results: SuiteResults, rows: Sequence[str]) -> str:
     ms = [m for (r, _), m in results.cells.items() if r in rows]
     if not ms:
         return "_Not run yet._"
+    # A row evaluated from another's checkpoints trains nothing: its cell is that row's.
+    trained = {(ROWS[r].evaluated_from or r, k) for (r, k) in results.cells if r in rows}
     commits = sorted({m.get("commit", "?") for m in ms})
     machines = sorted({m.get("machine", "?") for m in ms})
     wall = sum(sum(m.get("wall_s", {}).values()) for m in ms)
-    done = len(ms)
+    done = len(trained)
     return (
-        f"{done} cells; commit {', '.join(commits)}; machine {'; '.join(machines)}; "
+        f"{done} {'cell' if done == 1 else 'cells'}; commit {', '.join(commits)}; "
+        f"machine {'; '.join(machines)}; "
         f"wall time {wall / 3600:.2f} h (training + evaluation, summed over cells)."
     )
 

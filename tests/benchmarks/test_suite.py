@@ -212,6 +212,8 @@ def test_report_pairs_predicted_graph_episodes_with_the_ground_truth_ones(
     assert diff is not None and diff.interval.estimate < 0
     text = report.render_markdown(QUICK, ["predicted"], results)
     assert "SIR (L1), evaluated on predicted graphs − SIR (L1, paper)" in text
+    # rows evaluated from another row's checkpoints add episodes, not cells
+    assert "\n8 cells; commit" in text
     # a cell naming a row that does not evaluate it is refused, naming the file
     m = json.loads((res / "sir_l1_seed0.json").read_text())
     m["predicted"] = {"fc_graph_on_predicted": m["predicted"]["sir_l1_on_predicted"]}
