@@ -491,6 +491,7 @@ def test_rows_select_cells_in_the_order_given(tmp_path: Path) -> None:
 
 # -- end to end --------------------------------------------------------------------------------
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # its two suite runs may take 3000 s and 600 s
 def test_smoke_profile_end_to_end(tmp_path: Path) -> None:
     """The smoke profile's main experiment: real collection, training and rollouts."""
     root, res = tmp_path / "root", tmp_path / "res"
