@@ -502,7 +502,10 @@ def test_smoke_profile_end_to_end(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert "4 cells: 4 done" in done.stdout
     metrics = json.loads((res / "sir_l1_seed0.json").read_text())
-    assert len(metrics["episodes"]) == len(SMOKE.tasks) * SMOKE.episodes
+    clean = [e for e in metrics["episodes"] if e["distractors"] == 0]
+    assert len(clean) == len(SMOKE.tasks) * SMOKE.episodes
+    # SIR (L1) is a row of the distractors experiment too: its cell ran both settings
+    assert len(metrics["episodes"]) == 2 * len(clean)
     assert metrics["explanations"], "SIR's rollouts record its sub-graphs"
     again = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and "4 cells: 4 done" in again.stdout
