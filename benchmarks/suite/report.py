@@ -662,18 +662,14 @@ def write_report(
             + "\n".join(f"![{EXPERIMENTS[n].title}]({_relative(p, doc.parent)})" for n, p in figs)
             + "\n"
         )
-    page = None
+    page: Path | None = None
+    html = figures / f"suite_{profile.name}_explanations.html"
     if root is not None and "explanations" in experiments:
         rows = profile.experiment_rows("explanations")
         done = [f"{r}/seed{k}" for (r, k) in results.cells if r in rows]
-        page = explanations_html(
-            profile, root, figures / f"suite_{profile.name}_explanations.html", done=done
-        )
-    elif (
-        "explanations" in experiments
-        and (figures / f"suite_{profile.name}_explanations.html").is_file()
-    ):
-        page = figures / f"suite_{profile.name}_explanations.html"
+        page = explanations_html(profile, root, html, done=done)
+    elif "explanations" in experiments and html.is_file():
+        page = html
     if page is not None:
         seen = page_cells(page)
         text += (
