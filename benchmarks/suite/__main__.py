@@ -11,6 +11,7 @@ An expected error is one line ``<prog>: error: ...`` and exit status 2.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -94,10 +95,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def _dispatch(args: argparse.Namespace) -> int:
     from benchmarks.suite import profiles, runner
 
     if args.command == "cell":
+        # a SLURM time limit and `kill` send SIGTERM: the cell takes it as Ctrl-C, so it
+        # records why it stopped and the time its stages spent
+        signal.signal(signal.SIGTERM, _interrupt)
         runner.execute_cell(Path(args.dir))
         return 0
     profile = profiles.get_profile(args.profile)

@@ -6,6 +6,8 @@
   contents' digests of its config files) and its fingerprint;
 - ``checkpoints/last.ckpt`` and ``fit.log``: the training (resumed with ``--ckpt_path last``);
 - ``fit.done``: the training finished;
+- ``wall.json``: seconds spent in each stage, summed over the cell's tries (a resumed cell
+  reports the time of the tries before it too);
 - ``rollouts.jsonl``: one record per evaluation episode (appended, resumed);
 - ``metrics.json``: the cell's results; its presence marks the cell done;
 - ``failed.json``: the reason a try failed (removed when a retry starts);
@@ -42,12 +44,13 @@ CONF = REPO / "conf"
 
 CellState = Literal["done", "running", "failed", "missing"]
 
-SPEC, DONE, FAILED, RUNNING, FIT_DONE = (
+SPEC, DONE, FAILED, RUNNING, FIT_DONE, WALL = (
     "spec.json",
     "metrics.json",
     "failed.json",
     "running.json",
     "fit.done",
+    "wall.json",
 )
 
 

@@ -30,6 +30,7 @@ from benchmarks.suite.cells import (
     FIT_DONE,
     REPO,
     SPEC,
+    WALL,
     Cell,
     CellSpec,
     atomic_write_json,
@@ -384,21 +385,29 @@ def execute_cell(cell_dir: Path) -> dict[str, Any]:
     if cell.state() == "done":
         return cell.metrics()
     cell.claim()
-    stage, wall = "fit", {}
-    deadline = time.monotonic() + spec.timeout
+    # seconds per stage over every try: a kill between or inside stages loses no time
+    wall: dict[str, float] = dict(read_json(cell.path(WALL))) if cell.path(WALL).exists() else {}
+    stage, start = "fit", time.monotonic()
+
+    def spent(name: str) -> None:
+        wall[name] = wall.get(name, 0.0) + time.monotonic() - start
+        atomic_write_json(cell.path(WALL), wall)
+
+    deadline = start + spec.timeout
     try:
-        start = time.monotonic()
         if not cell.path(FIT_DONE).exists():
             _fit(cell, deadline)
-        wall["fit"] = time.monotonic() - start
+        spent("fit")
         stage, start = "evaluate", time.monotonic()
         _evaluate(cell)
-        wall["evaluate"] = time.monotonic() - start
+        spent("evaluate")
         stage = "metrics"
-        metrics = cell_metrics(cell, wall)
+        metrics = cell_metrics(cell, {k: wall.get(k, 0.0) for k in ("fit", "evaluate")})
         atomic_write_json(cell.path(DONE), metrics)
         return metrics
     except BaseException as err:
+        if stage != "metrics":
+            spent(stage)
         reason = "interrupted" if isinstance(err, KeyboardInterrupt) else f"{err}"
         if not isinstance(err, (KeyboardInterrupt, TimeoutError, RuntimeError)):
             reason = f"{type(err).__name__}: {err}\n{traceback.format_exc(limit=8)}"

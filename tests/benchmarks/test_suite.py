@@ -7,9 +7,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -354,6 +357,60 @@ def test_inside_a_cell_a_finished_training_is_not_repeated(
     assert calls == ["fit", "evaluate", "evaluate"] and cell.state() == "done"
     runner.execute_cell(cell.dir)  # done: nothing runs
     assert len(calls) == 3
+
+
+def test_a_cells_wall_time_sums_its_tries(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A resumed cell reports the seconds of the tries before it, not only its last one's."""
+    cell = _cell(tmp_path)
+    cell.dir.mkdir(parents=True)
+    atomic_write_json(cell.path("spec.json"), cell.spec.to_dict())
+    clock = [1000.0]
+    monkeypatch.setattr(runner, "time", SimpleNamespace(monotonic=lambda: clock[0]))
+    walls: list[dict[str, float]] = []
+
+    def fit(c: Cell, deadline: float) -> None:
+        clock[0] += 100.0
+        c.path("fit.done").write_text("1")
+
+    tries: list[str] = []
+
+    def evaluate(c: Cell) -> None:
+        tries.append("evaluate")
+        clock[0] += 30.0 if len(tries) == 1 else 50.0
+        if len(tries) == 1:
+            raise RuntimeError("a worker died twice")
+
+    def metrics(c: Cell, wall: dict[str, float]) -> dict[str, object]:
+        walls.append(wall)
+        return fake_metrics(c.spec)
+
+    monkeypatch.setattr(runner, "_fit", fit)
+    monkeypatch.setattr(runner, "_evaluate", evaluate)
+    monkeypatch.setattr(runner, "cell_metrics", metrics)
+    with pytest.raises(RuntimeError):
+        runner.execute_cell(cell.dir)
+    assert json.loads(cell.path("wall.json").read_text()) == {"fit": 100.0, "evaluate": 30.0}
+    runner.execute_cell(cell.dir)  # fit done: only the evaluation runs, for 50 s
+    assert walls == [{"fit": 100.0, "evaluate": 80.0}]
+
+
+def test_sigterm_stops_a_cell_as_ctrl_c_does(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """SLURM's time limit and `kill` send SIGTERM: the cell records it as an interruption."""
+
+    def execute(cell_dir: Path) -> None:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5)  # the handler raises before this ends
+        raise AssertionError("SIGTERM was not handled")
+
+    monkeypatch.setattr(runner, "execute_cell", execute)
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        with pytest.raises(KeyboardInterrupt, match="signal 15"):
+            suite_main(["cell", str(tmp_path)])
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def test_submitit_local_executor_runs_the_cells(
