@@ -402,7 +402,7 @@ def execute_cell(cell_dir: Path) -> dict[str, Any]:
         _evaluate(cell)
         spent("evaluate")
         stage = "metrics"
-        metrics = cell_metrics(cell, {k: wall.get(k, 0.0) for k in ("fit", "evaluate")})
+        metrics = cell_metrics(cell, dict(wall))
         atomic_write_json(cell.path(DONE), metrics)
         return metrics
     except BaseException as err:
