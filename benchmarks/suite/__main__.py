@@ -102,10 +102,11 @@ def _interrupt(signum: int, frame: object) -> None:
 def _dispatch(args: argparse.Namespace) -> int:
     from benchmarks.suite import profiles, runner
 
+    # a SLURM time limit and `kill` send SIGTERM: it is taken as Ctrl-C, so a cell records
+    # why it stopped and the time its stages spent, and `run` hands the interruption on to
+    # the cell it is running (the cell has its own session and would not see the signal)
+    signal.signal(signal.SIGTERM, _interrupt)
     if args.command == "cell":
-        # a SLURM time limit and `kill` send SIGTERM: the cell takes it as Ctrl-C, so it
-        # records why it stopped and the time its stages spent
-        signal.signal(signal.SIGTERM, _interrupt)
         runner.execute_cell(Path(args.dir))
         return 0
     profile = profiles.get_profile(args.profile)

@@ -10,6 +10,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -411,6 +412,48 @@ def test_sigterm_stops_a_cell_as_ctrl_c_does(
             suite_main(["cell", str(tmp_path)])
     finally:
         signal.signal(signal.SIGTERM, before)
+
+
+def test_sigterm_on_a_run_stops_its_cell_as_ctrl_c_does(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`kill <run>` reaches the cell: it runs in its own session, so the run hands it on."""
+    marker = tmp_path / "cell_saw"
+    child = (
+        "import pathlib, sys, time\n"
+        f"out = pathlib.Path({str(marker)!r})\n"
+        "out.write_text('started')\n"
+        "try:\n    time.sleep(60)\nexcept KeyboardInterrupt:\n"
+        "    out.write_text('interrupted')\n    sys.exit(1)\n"
+    )
+    real_popen = subprocess.Popen
+
+    def popen(args: list[str], **kwargs: object) -> subprocess.Popen:
+        if args[1:4] == ["-m", "benchmarks.suite", "cell"]:  # the cell: a stand-in
+            args = [sys.executable, "-c", child]
+        return real_popen(args, **kwargs)  # type: ignore[call-overload]
+
+    def terminate_when_started() -> None:
+        while not marker.exists():
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(runner.subprocess, "Popen", popen)
+    monkeypatch.setattr(runner, "prepare_data", lambda cells: None)
+
+    def unhandled(signum: int, frame: object) -> None:
+        raise AssertionError("`run` left SIGTERM to its default (the cell would run on)")
+
+    before = signal.signal(signal.SIGTERM, unhandled)  # not the default: it ends pytest
+    threading.Thread(target=terminate_when_started, daemon=True).start()
+    try:
+        with pytest.raises(KeyboardInterrupt, match="signal 15"):
+            suite_main(["run", "--profile", "smoke", "--only", "main", "--rows", "sir_l1",
+                        "--root", str(tmp_path / "root"), "--results", str(tmp_path / "res"),
+                        "--no-progress", "--no-report"])  # fmt: skip
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert marker.read_text() == "interrupted"
 
 
 def test_submitit_local_executor_runs_the_cells(
