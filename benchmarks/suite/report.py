@@ -577,6 +577,7 @@ def explanations_html(
     page that does not say, every cell of ``done``, the finished cells as ``row/seed<k>``):
     a fresh clone holds the committed results of cells whose rollouts stayed on another
     machine, and a page of its own few rollouts must not overwrite the page of all of them.
+    A page built without some cells of ``done`` names them at its top.
 
     Returns:
         The page (rebuilt or kept), or ``None`` when there is none and no cell of those rows
@@ -616,6 +617,15 @@ def explanations_html(
             html = html.replace("</head>", marker + "</head>", 1)
         else:
             html += marker
+        absent = sorted(set(done) - set(found))
+        if absent:
+            # finished cells whose rollouts are on another machine: their metrics are in
+            # the suite's tables, not on this page, and the reader must not take it as whole
+            note = (
+                "<p><b>Finished cells without rollouts where this page was built (their "
+                f"numbers are in the suite's tables, not here):</b> {', '.join(absent)}</p>"
+            )
+            html = html.replace("<body>", "<body>" + note, 1) if "<body>" in html else note + html
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(html, encoding="utf-8")
     return out

@@ -714,3 +714,10 @@ def test_the_explanations_page_of_more_cells_is_kept_when_a_clone_has_fewer_roll
     assert "old" in unmarked.read_text(), "a done cell without rollouts here: kept"
     report.explanations_html(QUICK, root, unmarked, done=["topk/seed0"])
     assert report.page_cells(unmarked) == ["sir_l1/seed0", "sir_l1/seed1", "topk/seed0"]
+    assert "without rollouts" not in unmarked.read_text()
+
+    partial = tmp_path / "partial.html"  # the finished cells it lacks are named on it
+    report.explanations_html(QUICK, root, partial, done=["sir_bce/seed1", "topk/seed0"])
+    assert report.page_cells(partial) == ["sir_l1/seed0", "sir_l1/seed1", "topk/seed0"]
+    body = partial.read_text().split("<body>", 1)[1]
+    assert body.startswith("<p><b>Finished cells without rollouts") and "sir_bce/seed1" in body
