@@ -569,7 +569,8 @@ def explanations_html(
     """The explanations experiment as one HTML page (:func:`sir_pyg.explain.build_report`)
     from the rollouts of its rows' cells under ``root`` (the run directory; rollouts are not
     kept in git): success tables, explanation metrics, most relevant nodes, figures and a
-    timeline of the first ``max_timeline_episodes`` episodes, written to ``out`` (the
+    timeline of the first ``max_timeline_episodes`` episodes, explanation graphs of the first
+    recorded task of each family, written to ``out`` (the
     self-contained page only: its figures are inlined, the report's other files are not
     kept), with the cells it saw in a comment (:func:`page_cells`).
 
@@ -602,6 +603,17 @@ def explanations_html(
             return out
     if not found:
         return None
+    # explanation graphs for a few tasks, the first recorded one of each family: one per
+    # (model, task) would make the page tens of MB; the tables keep every task
+    recorded: set[str] = set()
+    for path in found.values():
+        with open(path, encoding="utf-8") as lines:
+            recorded.update(json.loads(line)["task"] for line in lines if line.strip())
+    firsts: dict[str, str] = {}
+    for task in profile.tasks:
+        if task in recorded:
+            firsts.setdefault(task.split("_")[0], task)
+    figure_tasks = sorted(firsts.values()) or None
     with tempfile.TemporaryDirectory(prefix="suite_explanations_") as tmp:
         page = build_report(
             list(found.values()),
@@ -610,6 +622,7 @@ def explanations_html(
             max_frames_per_episode=0,
             max_timeline_episodes=max_timeline_episodes,
             dpi=60,
+            figure_tasks=figure_tasks,
         )
         html = Path(page).read_text(encoding="utf-8")
         marker = f"<!-- suite cells: {' '.join(sorted(found))} -->"

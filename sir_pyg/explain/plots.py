@@ -10,7 +10,7 @@ from __future__ import annotations
 import io
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -199,7 +199,9 @@ def plot_success_vs_distractors(tables: SuccessTables, title: str = "") -> Figur
 
 
 def report_figures(
-    records: Sequence[EpisodeRecord], tables: SuccessTables | None = None
+    records: Sequence[EpisodeRecord],
+    tables: SuccessTables | None = None,
+    tasks: Collection[str] | None = None,
 ) -> dict[str, Figure]:
     """Every figure of a report, keyed by a TensorBoard-style tag.
 
@@ -210,11 +212,18 @@ def report_figures(
     Args:
         records: episode records.
         tables: precomputed success tables (default: ``None``, computed from ``records``).
+        tasks: the tasks given per-task figures (default: ``None``, every task); a task
+            no record has is an error.
     """
+    if tasks is not None:
+        unknown = sorted(set(tasks) - {r.task for r in records})
+        if unknown:
+            raise ValueError(f"`tasks`: no episode record of {unknown}")
     tables = tables if tables is not None else success_tables(records)
     figs: dict[str, Figure] = {"success_vs_distractors": plot_success_vs_distractors(tables)}
     kept = kept_fraction_per_seed(records)
-    for model, task in sorted({(r.model, r.task) for r in records if r.has_graphs}):
+    pairs = {(r.model, r.task) for r in records if r.has_graphs}
+    for model, task in sorted(p for p in pairs if tasks is None or p[1] in tasks):
         graph = task_explanation(records, task, model)
         figs[f"explanation/{model}/{task}"] = plot_explanation_graph(
             graph, title=f"task explanation: {model} / {task}"

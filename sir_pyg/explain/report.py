@@ -19,7 +19,7 @@ import html
 import json
 import math
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -321,6 +321,7 @@ def build_report(
     max_timeline_episodes: int | None = None,
     decimals: int = 1,
     dpi: int = 90,
+    figure_tasks: Collection[str] | None = None,
 ) -> Path:
     """Build the report of one evaluation run.
 
@@ -335,12 +336,14 @@ def build_report(
             ``None``, all).
         decimals: digits of the success tables (default: 1).
         dpi: figure resolution (default: 90).
+        figure_tasks: the tasks given explanation-graph and kept-node figures (default:
+            ``None``, every task; the tables cover every task either way).
 
     Returns:
         The path of ``report.html``.
 
     Raises:
-        ValueError: if there is no record.
+        ValueError: if there is no record, or ``figure_tasks`` names a task no record has.
     """
     records = as_records(records_or_paths)
     if not records:
@@ -350,7 +353,7 @@ def build_report(
     tables: SuccessTables = success_tables(records)
     metrics = explanation_metrics(records)
     top = top_nodes_by_task(records)
-    figures = report_figures(records, tables)
+    figures = report_figures(records, tables, tasks=figure_tasks)
 
     (out / "tables.md").write_text(tables.to_markdown(decimals) + "\n", encoding="utf-8")
     (out / "tables.json").write_text(tables.to_json() + "\n", encoding="utf-8")
@@ -399,6 +402,8 @@ def build_report(
         parts.append(_metrics_html(metrics))
         parts.append(_top_nodes_html(records, top))
         for model, task in sorted(top):
+            if f"explanation/{model}/{task}" not in fig_png:  # not among ``figure_tasks``
+                continue
             parts.append(f'<h3>{esc(model)} / {esc(task)}</h3><div class="figs">')
             for kind in ("explanation", "kept_nodes"):
                 tag = f"{kind}/{model}/{task}"

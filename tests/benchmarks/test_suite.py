@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -684,11 +685,14 @@ def test_the_explanations_page_of_more_cells_is_kept_when_a_clone_has_fewer_roll
 
     root, page = tmp_path / "root", tmp_path / "page.html"
 
+    tasks = ["lift_red_cube", "lift_orange_ball", "topple_blue_cylinder"]  # QUICK's order
+
     def rollouts(row: str, seed: int) -> None:
         path = root / "cells" / row / f"seed{seed}" / runner.ROLLOUTS
         path.parent.mkdir(parents=True, exist_ok=True)
-        lines = [json.dumps(record_dict(episode_id=f"{row}{seed}{i}", model=row, seed=i))
-                 for i in range(2)]  # fmt: skip
+        lines = [json.dumps(record_dict(episode_id=f"{row}{seed}{i}", model=row, seed=i,
+                                        task=task, family=task.split("_")[0]))
+                 for i, task in enumerate(tasks)]  # fmt: skip
         path.write_text("\n".join(lines) + "\n")
 
     rollouts("sir_l1", 0)
@@ -696,6 +700,8 @@ def test_the_explanations_page_of_more_cells_is_kept_when_a_clone_has_fewer_roll
     assert report.explanations_html(QUICK, root, page) == page
     assert report.page_cells(page) == ["sir_l1/seed0", "sir_l1/seed1"]
     built = page.read_text()
+    graphs = sorted(re.findall(r'<img alt="explanation/([^"]+)"', built))
+    assert graphs == ["sir_l1/lift_red_cube", "sir_l1/topple_blue_cylinder"]  # a family's first
 
     shutil.rmtree(root)  # another machine: only a TopK cell's rollouts
     rollouts("topk", 0)

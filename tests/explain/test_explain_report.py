@@ -172,6 +172,16 @@ def test_report_figures_save_and_tensorboard(tmp_path: Path) -> None:
     log_figures(Writer(), figs, global_step=7)
     assert calls == [("explain/" + t, Figure, 7, True) for t in figs]
 
+    two = [episode_a(), episode_a(episode_id="ep9", task="stack_red_cube_green_cube")]
+    assert sorted(report_figures(two, tasks=["stack_red_cube_green_cube"])) == [
+        "explanation/sir/stack_red_cube_green_cube",
+        "kept_nodes/sir/stack_red_cube_green_cube",
+        "success_vs_distractors",
+    ]
+    assert sorted(report_figures(two, tasks=[])) == ["success_vs_distractors"]
+    with pytest.raises(ValueError, match=r"`tasks`: no episode record of \['lift_mug'\]"):
+        report_figures(two, tasks=["lift_mug"])
+
     from torch.utils.tensorboard import SummaryWriter
 
     with SummaryWriter(log_dir=str(tmp_path / "tb")) as writer:
