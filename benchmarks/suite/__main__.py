@@ -104,7 +104,8 @@ def _dispatch(args: argparse.Namespace) -> int:
 
     # a SLURM time limit and `kill` send SIGTERM: it is taken as Ctrl-C, so a cell records
     # why it stopped and the time its stages spent, and `run` hands the interruption on to
-    # the cell it is running (the cell has its own session and would not see the signal)
+    # the cell it is running (the cell is started in its own process group, so a signal to
+    # `run` alone does not reach it)
     signal.signal(signal.SIGTERM, _interrupt)
     if args.command == "cell":
         runner.execute_cell(Path(args.dir))

@@ -587,6 +587,7 @@ def explanations_html(
     import tempfile
 
     from benchmarks.suite.runner import ROLLOUTS
+    from sir_pyg.explain.records import load_records
     from sir_pyg.explain.report import build_report
 
     rows = profile.experiment_rows("explanations")
@@ -603,20 +604,18 @@ def explanations_html(
             return out
     if not found:
         return None
+    records = load_records(list(found.values()))
     # explanation graphs for a few tasks, the first recorded one of each family: one per
     # (model, task) would make the page tens of MB; the tables keep every task
-    recorded: set[str] = set()
-    for path in found.values():
-        with open(path, encoding="utf-8") as lines:
-            recorded.update(json.loads(line)["task"] for line in lines if line.strip())
+    family = {r.task: r.family for r in records}
     firsts: dict[str, str] = {}
     for task in profile.tasks:
-        if task in recorded:
-            firsts.setdefault(task.split("_")[0], task)
+        if task in family:
+            firsts.setdefault(family[task], task)
     figure_tasks = sorted(firsts.values()) or None
     with tempfile.TemporaryDirectory(prefix="suite_explanations_") as tmp:
         page = build_report(
-            list(found.values()),
+            records,
             tmp,
             title=f"Benchmarks suite ({profile.name}): {EXPERIMENTS['explanations'].title}",
             max_frames_per_episode=0,

@@ -402,7 +402,7 @@ def build_report(
         parts.append(_metrics_html(metrics))
         parts.append(_top_nodes_html(records, top))
         for model, task in sorted(top):
-            if f"explanation/{model}/{task}" not in fig_png:  # not among ``figure_tasks``
+            if figure_tasks is not None and task not in figure_tasks:
                 continue
             parts.append(f'<h3>{esc(model)} / {esc(task)}</h3><div class="figs">')
             for kind in ("explanation", "kept_nodes"):

@@ -418,7 +418,8 @@ def test_sigterm_stops_a_cell_as_ctrl_c_does(
 def test_sigterm_on_a_run_stops_its_cell_as_ctrl_c_does(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """`kill <run>` reaches the cell: it runs in its own session, so the run hands it on."""
+    """`kill <run>` reaches the cell: it runs in its own process group, so the run hands
+    the interruption on."""
     marker = tmp_path / "cell_saw"
     child = (
         "import pathlib, sys, time\n"
