@@ -5,7 +5,8 @@ A row is a stack of ``conf/`` files on top of ``conf/sir.yaml`` and ``conf/suite
 (the paper's setting: static cameras only, one GNN per view, the L1 grounding loss) plus
 named overrides; a profile fixes the tasks, demos, epochs, episodes and seeds. Every
 deviation from the paper is a row of its own (``sir_bce``, ``sir_proprio``,
-``sir_shared``), so its effect is measured.
+``sir_shared``), so its effect is measured. The ablation rows build on SIR (BCE) (``_SIR``
+says why).
 """
 
 from __future__ import annotations
@@ -74,6 +75,13 @@ class Row:
 
 _BC = "heads/bc_transformer.yaml"
 
+#: The SIR form the ablation rows build on (node features, views, head, proprioception,
+#: shared encoder, predicted graphs): SIR (BCE). The paper's L1 grounding loss (row
+#: ``sir_l1``) sits at the floor in the quick profile (4 of 96 episodes, FC-Graph's rate),
+#: where an ablation of it would measure nothing; the ``sir_l1`` / ``sir_bce`` pair measures
+#: the grounding loss itself.
+_SIR = "variants/sir.yaml"
+
 ROWS: dict[str, Row] = {
     r.name: r
     for r in (
@@ -89,10 +97,14 @@ ROWS: dict[str, Row] = {
         Row("naive", "Naive", ("variants/naive.yaml",)),
         Row("threshold", "Threshold", ("variants/threshold.yaml",)),
         Row("topk", "TopK", ("variants/topk.yaml",)),
-        Row("label_box", "Graph label+box", ("modalities/label_box.yaml",)),
-        Row("crop", "Graph crop", ("modalities/crop.yaml",)),
-        Row("fusion", "Fusion crop+box", ("views/fusion.yaml",)),
-        Row("points", "Graph points", ("modalities/points.yaml",)),
+        Row("label_box", "Graph label+box", (_SIR, "modalities/label_box.yaml"),
+            note="SIR (BCE) on label + box nodes"),
+        Row("crop", "Graph crop", (_SIR, "modalities/crop.yaml"),
+            note="SIR (BCE) on crop nodes"),
+        Row("fusion", "Fusion crop+box", (_SIR, "views/fusion.yaml"),
+            note="SIR (BCE) on one graph of both views' nodes"),
+        Row("points", "Graph points", (_SIR, "modalities/points.yaml"),
+            note="SIR (BCE) on point-set nodes"),
         Row("image_film", "Image+FiLM", ("baselines/image_film.yaml",), kind="image"),
         Row("pointcloud", "Point cloud", ("baselines/pointcloud.yaml",), kind="pointcloud"),
         Row("image_pointcloud", "Image+point cloud", ("baselines/image_pointcloud.yaml",),
@@ -102,13 +114,14 @@ ROWS: dict[str, Row] = {
                  "whole frames (the paper's own pre-trained image)"),
         Row("bc_image", "Image (BC-T)", ("baselines/image.yaml", _BC), kind="image"),
         Row("bc_topk", "TopK (BC-T)", ("variants/topk.yaml", _BC)),
-        Row("bc_sir", "SIR (BC-T)", ("variants/sir_l1.yaml", _BC)),
-        Row("sir_proprio", "SIR + proprioception", ("variants/sir_l1.yaml",),
+        Row("bc_sir", "SIR (BC-T)", (_SIR, _BC), note="SIR (BCE) with the BC-Transformer head"),
+        Row("sir_proprio", "SIR + proprioception", (_SIR,),
             ("--data.init_args.proprio", "true"),
-            note="adds the proprioception token (the paper uses static cameras only)"),
-        Row("sir_predicted", "SIR (predicted graphs)",
-            ("variants/sir_l1.yaml", "graphs/predicted.yaml"),
-            note="nodes from the learned RGB-D segmenter in training and evaluation"),
+            note="SIR (BCE) plus the proprioception token (the paper uses static cameras "
+                 "only)"),
+        Row("sir_predicted", "SIR (predicted graphs)", (_SIR, "graphs/predicted.yaml"),
+            note="SIR (BCE) on nodes from the learned RGB-D segmenter in training and "
+                 "evaluation"),
         Row("fc_graph_predicted", "FC-Graph (predicted graphs)",
             ("variants/fc_graph.yaml", "graphs/predicted.yaml"),
             note="nodes from the learned RGB-D segmenter in training and evaluation"),
@@ -118,9 +131,9 @@ ROWS: dict[str, Row] = {
         Row("sir_l1_on_predicted", "SIR (L1), evaluated on predicted graphs",
             evaluated_from="sir_l1",
             note="SIR (L1)'s checkpoints (ground-truth graphs) run on the segmenter's graphs"),
-        Row("sir_shared", "SIR shared encoder", ("variants/sir_l1.yaml",),
+        Row("sir_shared", "SIR shared encoder", (_SIR,),
             ("--model.init_args.graph.shared", "true"),
-            note="one GNN for both views (conf/sir.yaml's setting)"),
+            note="SIR (BCE) with one GNN for both views (conf/sir.yaml's setting)"),
     )
 }  # fmt: skip
 
@@ -157,17 +170,18 @@ EXPERIMENTS: dict[str, Experiment] = {
         Experiment("sparsification", "Sparsification ablations",
                    ("random", "naive", "threshold", "topk", "sir_l1", "sir_bce")),
         Experiment("features", "Node features and baselines",
-                   ("label_box", "crop", "sir_l1", "fusion", "points", "image_film",
+                   ("label_box", "crop", "sir_bce", "fusion", "points", "image_film",
                     "pointcloud", "image_pointcloud", "image_own")),
         Experiment("distractors", "Unseen distractor objects (0 vs 3-9)",
-                   ("image", "fc_graph", "threshold", "topk", "sir_l1"), distractors=True),
+                   ("image", "fc_graph", "threshold", "topk", "sir_l1", "sir_bce"),
+                   distractors=True),
         Experiment("bc_transformer", "BC-Transformer head", ("bc_image", "bc_topk", "bc_sir")),
         Experiment("fidelity", "Deviations from the paper's setting",
                    ("sir_l1", "sir_proprio", "sir_shared", "sir_bce")),
         Experiment("predicted", "Generated graphs (learned segmenter instead of the "
-                   "simulator's masks)", ("fc_graph", "sir_l1", "fc_graph_on_predicted",
-                                          "sir_l1_on_predicted", "fc_graph_predicted",
-                                          "sir_predicted")),
+                   "simulator's masks)", ("fc_graph", "sir_l1", "sir_bce",
+                                          "fc_graph_on_predicted", "sir_l1_on_predicted",
+                                          "fc_graph_predicted", "sir_predicted")),
         Experiment("explanations", "Explanations of the kept sub-graph",
                    ("sir_l1", "sir_bce", "topk", "threshold"), distractors=True,
                    needs=("distractors",)),
@@ -302,7 +316,7 @@ PROFILES: dict[str, Profile] = {
             tasks=QUICK_TASKS, demos_per_task=20, epochs=16, image_epochs=10, episodes=8,
             pointcloud_epochs=3,
             seeds=(0, 1), experiments=_ALL,
-            rows={"features": ("label_box", "sir_l1", "fusion", "points", "pointcloud")},
+            rows={"features": ("label_box", "sir_bce", "fusion", "points", "pointcloud")},
             overrides=("--data.init_args.stride", "2"),
             image_overrides=("--model.init_args.image.resize", "64"),
             horizons={"lift": 120, "stack": 220, "place": 220, "topple": 100},
@@ -316,7 +330,10 @@ PROFILES: dict[str, Profile] = {
                 "%, left Image at 2 of 96 episodes); point-cloud rows 3 epochs (their steps "
                 "cost ~6x a graph row's); "
                 "evaluation horizons about twice the expert's mean episode (lift 46, stack "
-                "85, place 96, topple 39 steps) and above its longest"
+                "85, place 96, topple 39 steps) and above its longest; the ablation rows "
+                "(node features, Fusion, BC-T, proprioception, shared encoder, predicted "
+                "graphs) build on SIR (BCE): SIR (L1, paper) succeeded in 4 of 96 episodes "
+                "at this budget, FC-Graph's floor, where an ablation of it measures nothing"
             ),
         ),
         Profile(

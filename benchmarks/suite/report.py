@@ -44,13 +44,13 @@ COMPARISONS: dict[str, tuple[tuple[str, str], ...]] = {
              ("sir_bce", "image"), ("sir_bce", "sir_l1")),
     "sparsification": (("sir_l1", "topk"), ("sir_bce", "topk"), ("sir_l1", "threshold"),
                        ("topk", "random")),
-    "features": (("sir_l1", "label_box"), ("sir_l1", "fusion"), ("sir_l1", "points"),
-                 ("sir_l1", "pointcloud"), ("sir_l1", "image_own"), ("image_own", "image")),
+    "features": (("sir_bce", "label_box"), ("sir_bce", "fusion"), ("sir_bce", "points"),
+                 ("sir_bce", "pointcloud"), ("sir_bce", "image_own"), ("image_own", "image")),
     "bc_transformer": (("bc_sir", "bc_topk"), ("bc_sir", "bc_image")),
     "predicted": (("sir_l1_on_predicted", "sir_l1"), ("fc_graph_on_predicted", "fc_graph"),
-                  ("sir_predicted", "sir_l1"), ("fc_graph_predicted", "fc_graph"),
+                  ("sir_predicted", "sir_bce"), ("fc_graph_predicted", "fc_graph"),
                   ("sir_predicted", "fc_graph_predicted")),
-    "fidelity": (("sir_proprio", "sir_l1"), ("sir_shared", "sir_l1"), ("sir_bce", "sir_l1")),
+    "fidelity": (("sir_proprio", "sir_bce"), ("sir_shared", "sir_bce"), ("sir_bce", "sir_l1")),
 }  # fmt: skip
 
 #: A distractor setting: ``0`` (none) or ``"3-9"`` (the paper's protocol).

@@ -162,7 +162,7 @@ def test_rows_evaluated_on_predicted_graphs_run_in_the_cells_they_evaluate(
     predicted = runner.plan_cells(QUICK, ["predicted"], tmp_path)
     # no cells of their own: the trained rows' cells evaluate for them, whatever --only says
     assert {c.spec.row for c in predicted} == {
-        "fc_graph", "sir_l1", "fc_graph_predicted", "sir_predicted"
+        "fc_graph", "sir_l1", "sir_bce", "fc_graph_predicted", "sir_predicted"
     }  # fmt: skip
     by_name = {c.name: c.spec for c in everything}
     for cell in predicted:
@@ -218,7 +218,7 @@ def test_report_pairs_predicted_graph_episodes_with_the_ground_truth_ones(
     text = report.render_markdown(QUICK, ["predicted"], results)
     assert "SIR (L1), evaluated on predicted graphs − SIR (L1, paper)" in text
     # rows evaluated from another row's checkpoints add episodes, not cells
-    assert "\n8 cells; commit" in text
+    assert "\n10 cells; commit" in text
     # a cell naming a row that does not evaluate it is refused, naming the file
     m = json.loads((res / "sir_l1_seed0.json").read_text())
     m["predicted"] = {"fc_graph_on_predicted": m["predicted"]["sir_l1_on_predicted"]}
@@ -728,3 +728,20 @@ def test_the_explanations_page_of_more_cells_is_kept_when_a_clone_has_fewer_roll
     assert report.page_cells(partial) == ["sir_l1/seed0", "sir_l1/seed1", "topk/seed0"]
     body = partial.read_text().split("<body>", 1)[1]
     assert body.startswith("<p><b>Finished cells without rollouts") and "sir_bce/seed1" in body
+
+
+def test_ablation_rows_build_on_sir_bce_and_are_compared_with_it() -> None:
+    # SIR (L1, paper) sits at FC-Graph's floor in the quick profile: ablating it measures
+    # nothing, so every row that varies one part of SIR stacks its file on SIR (BCE)'s
+    ablations = ("label_box", "crop", "fusion", "points", "bc_sir", "sir_proprio",
+                 "sir_shared", "sir_predicted")  # fmt: skip
+    for name in ablations:
+        configs = profiles.ROWS[name].configs
+        assert configs[0] == profiles.ROWS["sir_bce"].configs[0] == "variants/sir.yaml", name
+        assert "variants/sir_l1.yaml" not in configs, name
+    pairs = {p for e in ("features", "fidelity", "predicted") for p in report.COMPARISONS[e]}
+    for name in ("label_box", "fusion", "points", "sir_proprio", "sir_shared", "sir_predicted"):
+        assert (name, "sir_bce") in pairs or ("sir_bce", name) in pairs, name
+    for exp in ("features", "predicted", "distractors"):
+        assert "sir_bce" in profiles.EXPERIMENTS[exp].rows, exp
+    assert "sir_bce" in QUICK.experiment_rows("features")
