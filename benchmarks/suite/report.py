@@ -38,6 +38,9 @@ __all__ = [
 #: The hand-written readings of a results folder's tables (:func:`load_readings`).
 READINGS = "readings.md"
 
+#: The SIR rows whose kept sub-graph the image rows' Grad-CAM maps are set beside.
+SIR_ROWS: tuple[str, ...] = ("sir_l1", "sir_bce")
+
 #: The paper's comparisons, per experiment: (a, b) is reported as rate(a) − rate(b).
 COMPARISONS: dict[str, tuple[tuple[str, str], ...]] = {
     "main": (("sir_l1", "fc_graph"), ("sir_l1", "image"), ("sir_bce", "fc_graph"),
@@ -263,17 +266,21 @@ def explanation_table(results: SuiteResults, rows: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
-def grad_cam_table(results: SuiteResults, rows: Sequence[str], reference: str) -> str:
+def grad_cam_table(
+    results: SuiteResults, rows: Sequence[str], reference: str | Sequence[str]
+) -> str:
     """Per attributed row, setting and seed: the Grad-CAM maps' mean relevant-mass share,
     its spread over maps and the chance level (relevant area), beside the sub-graph
-    precision of ``reference`` (SIR) on the same setting and seed index; empty without
-    Grad-CAM results."""
+    precision of each ``reference`` row (the SIR rows) on the same setting and seed index;
+    empty without Grad-CAM results."""
+    refs = [reference] if isinstance(reference, str) else list(reference)
     lines = [
         "| model | distractors | seed | maps | relevant-mass share | share std | chance "
-        f"(relevant area) | {ROWS[reference].label} sub-graph precision |",
-        "|---|---|---|---|---|---|---|---|",
+        "(relevant area) | "
+        + " | ".join(f"{ROWS[r].label} sub-graph precision" for r in refs)
+        + " |",
+        "|---|---|---|---|---|---|---|" + "---|" * len(refs),
     ]
-    ref_seeds = results.seeds(reference)
     for row in rows:
         for setting in (0, "3-9"):
             for i, seed in enumerate(results.seeds(row)):
@@ -288,17 +295,21 @@ def grad_cam_table(results: SuiteResults, rows: Sequence[str], reference: str) -
                 share = _mean([m["share"] for m in ms], weights)
                 std = _mean([m["share_std"] for m in ms], weights)
                 area = _mean([m["relevant_area"] for m in ms], weights)
-                precision = None
-                if i < len(ref_seeds):
-                    ref = [
-                        m
-                        for m in results.cells[(reference, ref_seeds[i])].get("explanations", [])
-                        if _setting(int(m["distractors"])) == setting
-                    ]
-                    precision = _mean(
-                        [m["precision"] for m in ref], [int(m["scene_graphs"]) for m in ref]
-                    )
-                text = ["–" if v is None else f"{v:.2f}" for v in (share, std, area, precision)]
+                values = [share, std, area]
+                for ref_row in refs:
+                    ref_seeds = results.seeds(ref_row)
+                    precision = None
+                    if i < len(ref_seeds):
+                        ref = [
+                            m
+                            for m in results.cells[(ref_row, ref_seeds[i])].get("explanations", [])
+                            if _setting(int(m["distractors"])) == setting
+                        ]
+                        precision = _mean(
+                            [m["precision"] for m in ref], [int(m["scene_graphs"]) for m in ref]
+                        )
+                    values.append(precision)
+                text = ["–" if v is None else f"{v:.2f}" for v in values]
                 maps = sum(int(m["maps"]) for m in ms)
                 lines.append(
                     f"| {ROWS[row].label} | {setting} | {seed} | {maps} | "
@@ -350,7 +361,8 @@ def _experiment(name: str, rows: Sequence[str], results: SuiteResults) -> list[s
     if name == "explanations":
         out += [explanation_table(results, rows), ""]
         attributed = [r for r in ROWS if ROWS[r].grad_cam and results.seeds(r)]
-        cams = grad_cam_table(results, attributed, rows[0])
+        # beside every SIR row of the experiment (the paper's L1 and the BCE form)
+        cams = grad_cam_table(results, attributed, [r for r in rows if r in SIR_ROWS])
         if cams:
             out += ["Pixel attributions (Grad-CAM on the last ResNet stage, target: the "
                     "executed action chunk projected on itself) against the kept "

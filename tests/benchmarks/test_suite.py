@@ -198,6 +198,12 @@ def test_image_rows_record_grad_cam_and_the_report_sets_it_beside_sir(tmp_path: 
     text = report.render_markdown(QUICK, ["explanations"], results)
     assert "Pixel attributions (Grad-CAM" in text and lines[2] in text
     assert report.grad_cam_table(results, ["sir_l1"], "sir_l1") == ""  # none recorded
+    # beside both SIR rows: one precision column each, the same seed index
+    both = report.grad_cam_table(results, ["image"], ["sir_l1", "sir_bce"]).splitlines()
+    assert "SIR (L1, paper) sub-graph precision | SIR (BCE) sub-graph precision |" in both[0]
+    assert both[1].count("|") == both[2].count("|") == 10
+    assert both[2] == "| Image | 0 | 0 | 120 | 0.40 | 0.20 | 0.30 | 0.80 | 0.80 |"
+    assert both[2] in text  # the explanations experiment has both SIR rows
 
 
 def test_report_pairs_predicted_graph_episodes_with_the_ground_truth_ones(
