@@ -91,7 +91,7 @@ ROWS: dict[str, Row] = {
             note="fully connected graph, every node kept"),
         Row("sir_l1", "SIR (L1, paper)", ("variants/sir_l1.yaml",),
             note="the paper's L1 grounding loss on the node weights"),
-        Row("sir_bce", "SIR (BCE)", ("variants/sir.yaml",),
+        Row("sir_bce", "SIR (BCE)", (_SIR,),
             note="cross-entropy grounding on the node scores (conf/sir.yaml's form)"),
         Row("random", "Random", ("variants/random.yaml",)),
         Row("naive", "Naive", ("variants/naive.yaml",)),

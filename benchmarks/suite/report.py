@@ -235,6 +235,17 @@ def _mean(values: list[float | None], weights: list[int]) -> float | None:
     return sum(v * w for v, w in pairs) / sum(w for _, w in pairs)
 
 
+def _entries(
+    results: SuiteResults, row: str, seed: int, key: str, setting: Setting
+) -> list[dict[str, Any]]:
+    """A cell's per-task ``key`` entries (``explanations``, ``grad_cam``) of one setting."""
+    return [
+        m
+        for m in results.cells[(row, seed)].get(key, [])
+        if _setting(int(m["distractors"])) == setting
+    ]
+
+
 def explanation_table(results: SuiteResults, rows: Sequence[str]) -> str:
     keys = (
         ("kept_fraction", "kept nodes"),
@@ -251,11 +262,7 @@ def explanation_table(results: SuiteResults, rows: Sequence[str]) -> str:
     for row in rows:
         for setting in (0, "3-9"):
             for seed in results.seeds(row):
-                ms = [
-                    m
-                    for m in results.cells[(row, seed)].get("explanations", [])
-                    if _setting(int(m["distractors"])) == setting
-                ]
+                ms = _entries(results, row, seed, "explanations", setting)
                 if not ms:
                     continue
                 weights = [int(m["scene_graphs"]) for m in ms]
@@ -284,11 +291,7 @@ def grad_cam_table(
     for row in rows:
         for setting in (0, "3-9"):
             for i, seed in enumerate(results.seeds(row)):
-                ms = [
-                    m
-                    for m in results.cells[(row, seed)].get("grad_cam", [])
-                    if _setting(int(m["distractors"])) == setting
-                ]
+                ms = _entries(results, row, seed, "grad_cam", setting)
                 if not ms:
                     continue
                 weights = [int(m["maps"]) - int(m["zero_maps"]) for m in ms]
@@ -298,17 +301,14 @@ def grad_cam_table(
                 values = [share, std, area]
                 for ref_row in refs:
                     ref_seeds = results.seeds(ref_row)
-                    precision = None
-                    if i < len(ref_seeds):
-                        ref = [
-                            m
-                            for m in results.cells[(ref_row, ref_seeds[i])].get("explanations", [])
-                            if _setting(int(m["distractors"])) == setting
-                        ]
-                        precision = _mean(
-                            [m["precision"] for m in ref], [int(m["scene_graphs"]) for m in ref]
-                        )
-                    values.append(precision)
+                    ref = (
+                        _entries(results, ref_row, ref_seeds[i], "explanations", setting)
+                        if i < len(ref_seeds)
+                        else []
+                    )
+                    values.append(
+                        _mean([m["precision"] for m in ref], [int(m["scene_graphs"]) for m in ref])
+                    )
                 text = ["–" if v is None else f"{v:.2f}" for v in values]
                 maps = sum(int(m["maps"]) for m in ms)
                 lines.append(
