@@ -295,8 +295,40 @@ def cache_demo_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def cache_argv(demo_file: Path, cache_dir: Path) -> list[str]:
-    return [sys.executable, "-c", _CACHE_SCRIPT, str(demo_file), str(cache_dir)]
+#: Prepended to the build for the kill inside ``torch.save``: the cache's temporary file is
+#: written through a file object whose writes each take a few milliseconds, as on a slow disk.
+#: Without it the archive goes out in one burst at close, a window a poller on a loaded
+#: 2-core machine can miss; the code under test (temporary name, save, rename) is unchanged.
+_SLOW_SAVE = """
+import time, torch
+_save = torch.save
+class _SlowFile:
+    def __init__(self, path):
+        self._f = open(path, "wb")
+    def write(self, data):
+        time.sleep(0.005)
+        n = self._f.write(data)
+        self._f.flush()
+        return n
+    def flush(self):
+        self._f.flush()
+    def close(self):
+        self._f.close()
+def _slow_save(obj, f, *args, **kwargs):
+    if ".tmp" not in str(f):
+        return _save(obj, f, *args, **kwargs)
+    out = _SlowFile(f)
+    try:
+        return _save(obj, out, *args, **kwargs)
+    finally:
+        out.close()
+torch.save = _slow_save
+"""
+
+
+def cache_argv(demo_file: Path, cache_dir: Path, slow_save: bool = False) -> list[str]:
+    script = (_SLOW_SAVE if slow_save else "") + _CACHE_SCRIPT
+    return [sys.executable, "-c", script, str(demo_file), str(cache_dir)]
 
 
 def assert_same_payload(got: Any, want: Any, where: str = "cache") -> None:
@@ -336,13 +368,14 @@ def test_cache_build_killed_three_times_leaves_no_partial_cache_and_rebuilds_it_
         return [p for p in cache_dir.glob("*") if ".tmp" in p.name] if cache_dir.is_dir() else []
 
     for kill in range(3):
-        stage = launch(cache_argv(cache_demo_file, cache_dir), tmp_path)
-        if kill == 1:  # in torch.save of the finished payload: its temporary file appears
-            # (torch.save writes the archive out when it closes it: the file stays empty)
+        stage = launch(cache_argv(cache_demo_file, cache_dir, slow_save=kill == 1), tmp_path)
+        if kill == 1:  # in torch.save of the finished payload, part of its archive written
             leftovers = set(temporary())
-            stage.wait_until(
-                changes(lambda: set(temporary())), "the cache's temporary file", poll=0
-            )
+
+            def partly_written(before: set[Path] = leftovers) -> bool:
+                return any(size_of(p) > 0 for p in set(temporary()) - before)
+
+            stage.wait_until(partly_written, "part of the cache's temporary file")
         else:  # part of the samples built (the bar counts whole demos)
             at = int(rng.uniform(0.2, 0.6) * samples)
             built = functools.partial(tqdm_count, stage, "scene graphs")
