@@ -31,7 +31,8 @@ from sir_pyg.worker_pool import (
 
 
 def by_index(outcomes: list[Outcome]) -> dict[int, Outcome]:
-    got = {out.index: out for out in outcomes}
+    """The outcomes keyed and ordered by job index (they come back in completion order)."""
+    got = {out.index: out for out in sorted(outcomes, key=lambda out: out.index)}
     assert len(got) == len(outcomes), "an index came back twice"
     return got
 
