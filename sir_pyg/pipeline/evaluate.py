@@ -39,9 +39,15 @@ def checkpoint_agent_factory(
     )
 
 
-#: Scene-graph settings an evaluation may replace: they change how nodes are found, not the
-#: sizes of what the policy reads.
-EVALUATION_SCENE_GRAPH_KEYS = ("segmenter", "min_confidence", "min_pixels", "opening")
+#: Scene-graph settings an evaluation may replace: they change how nodes are found or the
+#: arithmetic the frozen encoders run in, not the sizes of what the policy reads.
+EVALUATION_SCENE_GRAPH_KEYS = (
+    "segmenter",
+    "min_confidence",
+    "min_pixels",
+    "opening",
+    "encoder_precision",
+)
 
 
 def override_scene_graph(settings: Mapping[str, Any], changes: Mapping[str, Any]) -> dict[str, Any]:

@@ -280,11 +280,17 @@ def test_fit_runs_pretrain_and_cache_before_fitting_then_reports(
     assert calls[-1]["factory"].hparams["scene_graph"] == {**settings, "min_confidence": 0.7}
     assert calls[-1]["factory"]().config.min_confidence == 0.7
     assert override_scene_graph(settings, {}) == settings
+    # the frozen encoders' arithmetic (a bfloat16-trained policy read in float32)
+    evaluate_checkpoint(ckpt, out, scene_graph={"encoder_precision": "float32"})
+    assert calls[-1]["factory"].hparams["scene_graph"]["encoder_precision"] == "float32"
+    assert calls[-1]["factory"]().config.encoder_precision == "float32"
     # ... but not the settings the policy's inputs depend on, nor invalid values
     with pytest.raises(ValueError, match=r"overrides \['views'\] cannot change at evaluation"):
         evaluate_checkpoint(ckpt, out, scene_graph={"views": "fusion"})
     with pytest.raises(ValueError, match="min_confidence must be a number in"):
         evaluate_checkpoint(ckpt, out, scene_graph={"min_confidence": 2.0})
+    with pytest.raises(ValueError, match="encoder_precision must be one of"):
+        evaluate_checkpoint(ckpt, out, scene_graph={"encoder_precision": "float8"})
 
 
 def test_evaluate_refuses_what_is_not_a_policy_checkpoint(tmp_path: Path) -> None:
