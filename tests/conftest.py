@@ -4,6 +4,9 @@ names, proprioception, 7-d actions) and an untrained crop encoder checkpoint."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import shutil
+import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -14,6 +17,33 @@ import torch
 from sir_pyg.data.hdf5 import DemoWriter
 from sir_pyg.data.observation import Observation
 from sir_pyg.data.synthetic import synthetic_observation
+
+_TMPDIR_KEY = pytest.StashKey[tuple[str, str | None]]()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Point this run's temporary files (and its subprocesses', through ``TMPDIR``) at one
+    folder that :func:`pytest_unconfigure` removes: PyG writes each ``MessagePassing``
+    subclass's generated module to a named temporary file it never deletes
+    (``torch_geometric.template``), once per class and process, and the tests start many
+    processes."""
+    folder = tempfile.mkdtemp(prefix="sir_pyg_tests_")
+    config.stash[_TMPDIR_KEY] = (folder, os.environ.get("TMPDIR"))
+    os.environ["TMPDIR"] = folder
+    tempfile.tempdir = folder
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if _TMPDIR_KEY not in config.stash:
+        return
+    folder, before = config.stash[_TMPDIR_KEY]
+    if before is None:
+        os.environ.pop("TMPDIR", None)
+    else:
+        os.environ["TMPDIR"] = before
+    tempfile.tempdir = None
+    shutil.rmtree(folder, ignore_errors=True)
+
 
 TINY_CAMERAS = ("agentview_left", "agentview_right")
 TINY_STEPS = 14
