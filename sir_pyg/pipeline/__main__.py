@@ -10,7 +10,8 @@ The data stages read the same configs as ``lightning fit`` (and take its overrid
 The others take their own arguments::
 
     python -m sir_pyg.pipeline evaluate --checkpoint runs/sir/checkpoints/last.ckpt \\
-        --out runs/sir/eval.jsonl [--tasks lift] [--episodes 4] [--workers 2]
+        --out runs/sir/eval.jsonl [--tasks lift] [--episodes 4] [--workers 2] \\
+        [--scene-graph segmenter=data/encoders/segmenter.pt min_confidence=0.5]
     python -m sir_pyg.pipeline report runs/sir/eval.jsonl --out runs/sir/eval_report
 
 Each stage does nothing when its output is already there and keeps what a killed run
@@ -49,6 +50,20 @@ def _int_at_least(minimum: int) -> Callable[[str], int]:
 _positive, _non_negative = _int_at_least(1), _int_at_least(0)
 
 
+def _setting(text: str) -> tuple[str, object]:
+    """An argparse type: ``KEY=VALUE``, the value read as a YAML scalar (``0.5`` a number,
+    ``null`` None, anything else a string)."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key, yaml.safe_load(value) if value else ""
+    except yaml.YAMLError:
+        return key, value
+
+
 def _evaluate_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=f"{PROG} evaluate", description="rollouts of a checkpoint")
     p.add_argument("--checkpoint", required=True, help="Lightning checkpoint of PolicyModule")
@@ -63,6 +78,16 @@ def _evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-frames", action="store_true")
     p.add_argument("--compile", action="store_true", help="compile the inference paths")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--scene-graph",
+        type=_setting,
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scene-graph settings to replace for this evaluation (those that change how "
+        "nodes are found or the encoders' precision, e.g. segmenter=PATH: a policy trained "
+        "on the simulator's graphs run on predicted ones)",
+    )
     return p
 
 
@@ -120,6 +145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 save_frames=a.save_frames,
                 compile=a.compile,
                 progress=not a.no_progress,
+                scene_graph=dict(a.scene_graph) or None,
             )
             print(results)
         else:

@@ -333,6 +333,32 @@ def test_subcommands_run_one_stage(
     assert code == 2 and "no.ckpt" in capsys.readouterr().err
 
 
+def test_evaluate_stage_passes_scene_graph_settings(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    calls: list[dict[str, Any]] = []
+
+    def fake(checkpoint: str, out: str, **kwargs: Any) -> str:
+        calls.append(kwargs)
+        return "results"
+
+    monkeypatch.setattr("sir_pyg.pipeline.evaluate.evaluate_checkpoint", fake)
+    base = ["evaluate", "--checkpoint", "c.ckpt", "--out", "o.jsonl"]
+    assert pipeline_main(base) == 0
+    assert calls[-1]["scene_graph"] is None  # the checkpoint's own settings
+    args = ["--scene-graph", "segmenter=seg.pt", "min_confidence=0.7", "encoder_precision=float32"]
+    assert pipeline_main([*base, *args]) == 0
+    assert calls[-1]["scene_graph"] == {
+        "segmenter": "seg.pt",
+        "min_confidence": 0.7,
+        "encoder_precision": "float32",
+    }
+    with pytest.raises(SystemExit) as exit_info:
+        pipeline_main([*base, "--scene-graph", "segmenter"])
+    assert exit_info.value.code == 2
+    assert "expected KEY=VALUE, got 'segmenter'" in capsys.readouterr().err
+
+
 def test_module_entry_point(tmp_path: Path) -> None:
     done = subprocess.run(
         [sys.executable, "-m", "sir_pyg.pipeline", "--help"], capture_output=True, text=True
