@@ -30,12 +30,10 @@ suite's profile directory (``--root``)::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,6 +41,8 @@ import numpy as np
 import torch
 from _machine import machine_info
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the benchmarks package
+from benchmarks.suite.runner import working_directory
 from sir_pyg.data.hdf5 import DemoReader
 from sir_pyg.data.observation import Observation
 from sir_pyg.encoders.inference import native_bfloat16
@@ -57,16 +57,6 @@ from sir_pyg.statistics import paired_difference, wilson_interval
 
 RESULTS = Path(__file__).resolve().parent / "results"
 PRECISIONS = ("bfloat16", "float32")
-
-
-@contextlib.contextmanager
-def working_directory(path: Path) -> Iterator[None]:
-    old = Path.cwd()
-    os.chdir(path)
-    try:
-        yield
-    finally:
-        os.chdir(old)
 
 
 def read_cell(cell: Path) -> dict[str, Any]:
@@ -165,9 +155,33 @@ def compare_features_and_plans(
     }
 
 
-def outcomes(path: Path) -> dict[tuple[str, int, int], bool]:
+def outcomes(path: Path) -> dict[Key, bool]:
     records, _ = read_jsonl(path)
     return {(r["task"], int(r["seed"]), int(r["distractors"])): bool(r["success"]) for r in records}
+
+
+Key = tuple[str, int, int]
+
+
+def paired_outcomes(
+    a: dict[Key, bool], b: dict[Key, bool], keys: tuple[str, str], names: tuple[str, str]
+) -> dict[str, Any]:
+    """Two evaluations of the same episodes: success of each (under ``keys``) over the
+    episodes both ran, the paired difference ``a − b`` (its text with ``names``), and the
+    episodes whose outcome differs."""
+    shared = sorted(set(a) & set(b))
+    out: dict[str, Any] = {"success": {}}
+    for key, res in zip(keys, (a, b)):
+        wins = sum(res[k] for k in shared)
+        iv = wilson_interval(wins, len(shared))
+        out["success"][key] = {"successes": wins, "n": len(shared), **iv.to_dict()}
+    diff = paired_difference(
+        {k: a[k] for k in shared}, {k: b[k] for k in shared}, name_a=names[0], name_b=names[1]
+    )
+    out["paired_difference"] = diff.to_dict()
+    out["paired_difference_text"] = diff.text()
+    out["flipped"] = [list(k) for k in shared if a[k] != b[k]]
+    return out
 
 
 def run_rollouts(
@@ -175,7 +189,7 @@ def run_rollouts(
 ) -> dict[str, Any]:
     """Step 3: the cell's 0-distractor episodes in each precision."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    per: dict[str, dict[tuple[str, int, int], bool]] = {}
+    per: dict[str, dict[Key, bool]] = {}
     walls: dict[str, float] = {}
     for p in precisions:
         path = out_dir / f"{p}.jsonl"
@@ -197,16 +211,7 @@ def run_rollouts(
         walls[p] = time.monotonic() - start
         per[p] = outcomes(path)
     test, ref = precisions
-    out: dict[str, Any] = {"wall_s": walls, "success": {}}
-    for p, res in per.items():
-        iv = wilson_interval(sum(res.values()), len(res))
-        out["success"][p] = {"successes": sum(res.values()), "n": len(res), **iv.to_dict()}
-    diff = paired_difference(per[test], per[ref], name_a=test, name_b=ref)
-    out["paired_difference"] = diff.to_dict()
-    out["paired_difference_text"] = diff.text()
-    shared = sorted(set(per[test]) & set(per[ref]))
-    out["flipped"] = [list(k) for k in shared if per[test][k] != per[ref][k]]
-    return out
+    return {"wall_s": walls, **paired_outcomes(per[test], per[ref], (test, ref), (test, ref))}
 
 
 def main() -> None:

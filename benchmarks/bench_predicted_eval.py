@@ -24,17 +24,13 @@ from pathlib import Path
 from typing import Any
 
 from _machine import machine_info
-from bench_precision import outcomes, read_cell, working_directory
+from bench_precision import Key, outcomes, paired_outcomes, read_cell
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the benchmarks package
-from benchmarks.suite.runner import predicted_scene_graph
+from benchmarks.suite.runner import predicted_scene_graph, working_directory
 from sir_pyg.eval.results import read_jsonl
 from sir_pyg.pipeline.evaluate import evaluate_checkpoint
-from sir_pyg.statistics import paired_difference, wilson_interval
 
 RESULTS = Path(__file__).resolve().parent / "results"
-
-Key = tuple[str, int, int]
 
 
 def families(path: Path) -> dict[str, str]:
@@ -54,28 +50,21 @@ def summary(
             f"no episode in both the predicted-graph ({len(predicted)}) and the ground-truth "
             f"({len(truth)}) rollouts"
         )
-    out: dict[str, Any] = {"episodes": len(shared), "success": {}, "per_family": {}}
-    for name, res in (("predicted", predicted), ("ground_truth", truth)):
-        wins = sum(res[k] for k in shared)
-        iv = wilson_interval(wins, len(shared))
-        out["success"][name] = {"successes": wins, "n": len(shared), **iv.to_dict()}
+    out = paired_outcomes(
+        predicted,
+        truth,
+        ("predicted", "ground_truth"),
+        ("predicted graphs", "ground-truth graphs"),
+    )
+    per_family = {}
     for name in sorted({family[k[0]] for k in shared}):
         keys = [k for k in shared if family[k[0]] == name]
-        out["per_family"][name] = {
+        per_family[name] = {
             "n": len(keys),
             "predicted": sum(predicted[k] for k in keys),
             "ground_truth": sum(truth[k] for k in keys),
         }
-    diff = paired_difference(
-        {k: predicted[k] for k in shared},
-        {k: truth[k] for k in shared},
-        name_a="predicted graphs",
-        name_b="ground-truth graphs",
-    )
-    out["paired_difference"] = diff.to_dict()
-    out["paired_difference_text"] = diff.text()
-    out["flipped"] = [list(k) for k in shared if predicted[k] != truth[k]]
-    return out
+    return {"episodes": len(shared), **out, "per_family": per_family}
 
 
 def main() -> None:

@@ -227,7 +227,7 @@ def _fit(cell: Cell, deadline: float) -> None:
 
 
 @contextlib.contextmanager
-def _working_directory(path: Path) -> Iterator[None]:
+def working_directory(path: Path) -> Iterator[None]:
     """``os.chdir`` for a block (``contextlib.chdir`` needs Python 3.11)."""
     before = os.getcwd()
     os.chdir(path)
@@ -294,7 +294,7 @@ def _evaluate(cell: Cell) -> None:
             for row, seeds in sorted(spec.predicted.items())
         ]
     # The checkpoint names its encoders relative to the run directory, as fit saw them.
-    with _working_directory(cell.root):
+    with working_directory(cell.root):
         if spec.predicted:
             _ensure_segmenter(cell, predicted["segmenter"])
         for rollouts, model, seeds, count, options in runs:
