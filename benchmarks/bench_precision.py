@@ -184,6 +184,41 @@ def paired_outcomes(
     return out
 
 
+def paired_by_family(
+    a: dict[Key, bool],
+    b: dict[Key, bool],
+    family: dict[str, str],
+    keys: tuple[str, str],
+    names: tuple[str, str],
+) -> dict[str, Any]:
+    """:func:`paired_outcomes` over the episodes both ran, with each family's successes
+    (``family`` maps a task id to its family).
+
+    Raises:
+        ValueError: no episode is in both.
+    """
+    shared = sorted(set(a) & set(b))
+    if not shared:
+        raise ValueError(
+            f"no episode in both the {names[0]} ({len(a)}) and the {names[1]} ({len(b)}) rollouts"
+        )
+    per_family = {}
+    for name in sorted({family[k[0]] for k in shared}):
+        ks = [k for k in shared if family[k[0]] == name]
+        per_family[name] = {
+            "n": len(ks),
+            keys[0]: sum(a[k] for k in ks),
+            keys[1]: sum(b[k] for k in ks),
+        }
+    return {"episodes": len(shared), **paired_outcomes(a, b, keys, names), "per_family": per_family}
+
+
+def families(path: Path) -> dict[str, str]:
+    """Task id → family, from a rollouts file's records."""
+    records, _ = read_jsonl(path)
+    return {str(r["task"]): str(r["family"]) for r in records}
+
+
 def run_rollouts(
     checkpoint: Path, spec: dict[str, Any], precisions: Sequence[str], out_dir: Path, workers: int
 ) -> dict[str, Any]:

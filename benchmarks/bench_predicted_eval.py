@@ -24,19 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from _machine import machine_info
-from bench_precision import Key, outcomes, paired_outcomes, read_cell
+from bench_precision import Key, families, outcomes, paired_by_family, read_cell
 
 from benchmarks.suite.runner import predicted_scene_graph, working_directory
-from sir_pyg.eval.results import read_jsonl
 from sir_pyg.pipeline.evaluate import evaluate_checkpoint
 
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-def families(path: Path) -> dict[str, str]:
-    """Task id → family, from a rollouts file's records."""
-    records, _ = read_jsonl(path)
-    return {str(r["task"]): str(r["family"]) for r in records}
 
 
 def summary(
@@ -44,27 +37,13 @@ def summary(
 ) -> dict[str, Any]:
     """Success on both kinds of graph (per family and overall), paired on shared episodes;
     ``family`` maps each task id to its family."""
-    shared = sorted(set(predicted) & set(truth))
-    if not shared:
-        raise ValueError(
-            f"no episode in both the predicted-graph ({len(predicted)}) and the ground-truth "
-            f"({len(truth)}) rollouts"
-        )
-    out = paired_outcomes(
+    return paired_by_family(
         predicted,
         truth,
+        family,
         ("predicted", "ground_truth"),
         ("predicted graphs", "ground-truth graphs"),
     )
-    per_family = {}
-    for name in sorted({family[k[0]] for k in shared}):
-        keys = [k for k in shared if family[k[0]] == name]
-        per_family[name] = {
-            "n": len(keys),
-            "predicted": sum(predicted[k] for k in keys),
-            "ground_truth": sum(truth[k] for k in keys),
-        }
-    return {"episodes": len(shared), **out, "per_family": per_family}
 
 
 def main() -> None:

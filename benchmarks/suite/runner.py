@@ -53,6 +53,7 @@ __all__ = [
     "cell_metrics",
     "execute_cell",
     "export_metrics",
+    "lightning_command",
     "plan_cells",
     "prepare_data",
     "run_cells",
@@ -189,7 +190,9 @@ def _machine() -> str:
     return f"{model}, {info['cpu_count']} cores"
 
 
-def _lightning() -> list[str]:
+def lightning_command() -> list[str]:
+    """The ``lightning`` entry point of this interpreter's environment (the module where
+    the script is not installed)."""
     script = Path(sys.executable).with_name("lightning")
     return [str(script)] if script.exists() else [sys.executable, "-m", "sir_pyg"]
 
@@ -197,7 +200,7 @@ def _lightning() -> list[str]:
 def _fit(cell: Cell, deadline: float) -> None:
     spec = cell.spec
     args = [a if not a.startswith("conf/") else str(REPO / a) for a in spec.fit_args]
-    cmd = [*_lightning(), "fit", *args, "--ckpt_path", "last"]
+    cmd = [*lightning_command(), "fit", *args, "--ckpt_path", "last"]
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
     with open(cell.path("fit.log"), "ab") as log:

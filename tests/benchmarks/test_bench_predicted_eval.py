@@ -39,7 +39,10 @@ def test_summary_pairs_by_episode_and_counts_per_family() -> None:
     assert got["flipped"] == [["lift_red_cube", 1, 0], ["stack_a_b", 0, 0]]
     assert got["paired_difference"]["estimate"] == pytest.approx(-2 / 3)
     assert got["paired_difference_text"].startswith("predicted graphs − ground-truth graphs")
-    with pytest.raises(ValueError, match=r"no episode in both .* \(1\) and the ground-truth \(3\)"):
+    with pytest.raises(
+        ValueError,
+        match=r"no episode in both the predicted graphs \(1\) and the ground-truth graphs \(3\)",
+    ):
         bench_predicted_eval.summary({("other", 0, 0): True}, truth, family)
 
 
