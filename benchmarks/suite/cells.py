@@ -44,13 +44,14 @@ CONF = REPO / "conf"
 
 CellState = Literal["done", "running", "failed", "missing"]
 
-SPEC, DONE, FAILED, RUNNING, FIT_DONE, WALL = (
+SPEC, DONE, FAILED, RUNNING, FIT_DONE, WALL, COMMITS = (
     "spec.json",
     "metrics.json",
     "failed.json",
     "running.json",
     "fit.done",
     "wall.json",
+    "commits.json",
 )
 
 

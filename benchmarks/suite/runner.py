@@ -18,6 +18,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -26,6 +27,7 @@ from typing import Any
 
 from benchmarks._machine import machine_info
 from benchmarks.suite.cells import (
+    COMMITS,
     DONE,
     FIT_DONE,
     REPO,
@@ -50,6 +52,7 @@ __all__ = [
     "ROLLOUTS",
     "LocalLauncher",
     "SubmititLauncher",
+    "cell_commits",
     "cell_metrics",
     "execute_cell",
     "export_metrics",
@@ -180,6 +183,27 @@ def _commit() -> str:
         return out.stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def _note_commit(cell: Cell, stage: str) -> None:
+    """Add the checked-out commit to the commits ``stage`` ran at (``commits.json``): a cell
+    resumed after a checkout has run on more than one."""
+    path = cell.path(COMMITS)
+    commits: dict[str, list[str]] = dict(read_json(path)) if path.exists() else {}
+    now = _commit()
+    if now not in commits.setdefault(stage, []):
+        commits[stage].append(now)
+        atomic_write_json(path, commits)
+
+
+def cell_commits(cell: Cell) -> tuple[str, dict[str, list[str]]]:
+    """The commit a cell's results belong to, the first its training ran at (the checked-out
+    one where the cell recorded none, as before ``commits.json``), and every commit per
+    stage."""
+    path = cell.path(COMMITS)
+    commits: dict[str, list[str]] = dict(read_json(path)) if path.exists() else {}
+    first = (commits.get("fit") or commits.get("evaluate") or [_commit()])[0]
+    return first, commits
 
 
 def _machine() -> str:
@@ -359,13 +383,15 @@ def cell_metrics(cell: Cell, wall: dict[str, float]) -> dict[str, Any]:
                 )
             predicted[row] = _episodes(by_row[row])
     top = top_nodes_by_task(records)
+    commit, commits = cell_commits(cell)
     return {
         "profile": cell.spec.profile,
         "row": cell.spec.row,
         "label": ROWS[cell.spec.row].label,
         "seed": cell.spec.seed,
         "fingerprint": cell.spec.fingerprint(),
-        "commit": _commit(),
+        "commit": commit,
+        "commits": commits,
         "machine": _machine(),
         "wall_s": wall,
         "episodes": _episodes(records),
@@ -399,9 +425,11 @@ def execute_cell(cell_dir: Path) -> dict[str, Any]:
     deadline = start + spec.timeout
     try:
         if not cell.path(FIT_DONE).exists():
+            _note_commit(cell, "fit")
             _fit(cell, deadline)
         spent("fit")
         stage, start = "evaluate", time.monotonic()
+        _note_commit(cell, "evaluate")
         _evaluate(cell)
         spent("evaluate")
         stage = "metrics"
@@ -479,6 +507,15 @@ def _record_death(cell: Cell, code: int | str) -> None:
     cell.fail("cell", f"the cell process ended with {code}:\n" + "\n".join(tail))
 
 
+@contextlib.contextmanager
+def _removed(path: str) -> Iterator[None]:
+    """Delete the directory ``path`` when the block ends, however it ends."""
+    try:
+        yield
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
+
+
 class LocalLauncher:
     """Runs the cells one after another, each in a child process of this machine. Before a
     cell starts, the data stages of its row run (:func:`prepare_data`: demos, encoders,
@@ -496,11 +533,14 @@ class LocalLauncher:
                     cell.fail("data", str(err))
                     advance(cell)
                     continue
-            with open(cell.path("cell.log"), "ab") as log:
+            # The cell's temporary files (PyG writes each MessagePassing class's generated
+            # module to one per process, never deleted) go with the cell's processes.
+            tmp = tempfile.mkdtemp(prefix=f"sir_pyg_{cell.spec.row}_seed{cell.spec.seed}_")
+            with open(cell.path("cell.log"), "ab") as log, _removed(tmp):
                 proc = subprocess.Popen(
                     [sys.executable, "-m", "benchmarks.suite", "cell", str(cell.dir)],
-                    cwd=REPO, env=_child_env(), stdout=log, stderr=subprocess.STDOUT,
-                    start_new_session=True,
+                    cwd=REPO, env={**_child_env(), "TMPDIR": tmp}, stdout=log,
+                    stderr=subprocess.STDOUT, start_new_session=True,
                 )  # fmt: skip
                 try:
                     code: int | str = proc.wait(timeout=cell.spec.timeout * 2 + 600)

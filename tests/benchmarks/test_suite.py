@@ -15,6 +15,7 @@ import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
+from typing import Any
 
 import pytest
 
@@ -402,6 +403,44 @@ def test_a_cells_wall_time_sums_its_tries(tmp_path: Path, monkeypatch: pytest.Mo
     assert walls == [{"fit": 100.0, "evaluate": 80.0}]
 
 
+def test_a_cell_keeps_the_commit_its_training_ran_at(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A cell trained at one commit and resumed at another belongs to the first; both are
+    kept per stage."""
+    cell = _cell(tmp_path)
+    cell.dir.mkdir(parents=True)
+    atomic_write_json(cell.path("spec.json"), cell.spec.to_dict())
+    head = ["aaa1111"]
+    monkeypatch.setattr(runner, "_commit", lambda: head[0])
+    # before commits.json existed: the checked-out commit
+    assert runner.cell_commits(cell) == ("aaa1111", {})
+
+    def fit(c: Cell, deadline: float) -> None:
+        c.path("fit.done").write_text("1")
+
+    def evaluate(c: Cell) -> None:
+        if head[0] == "aaa1111":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "_fit", fit)
+    monkeypatch.setattr(runner, "_evaluate", evaluate)
+    monkeypatch.setattr(
+        runner,
+        "cell_metrics",
+        lambda c, wall: {**fake_metrics(c.spec), "commit": runner.cell_commits(c)},
+    )
+    with pytest.raises(KeyboardInterrupt):
+        runner.execute_cell(cell.dir)
+    head[0] = "bbb2222"
+    metrics = runner.execute_cell(cell.dir)
+    assert metrics["commit"] == (
+        "aaa1111",
+        {"fit": ["aaa1111"], "evaluate": ["aaa1111", "bbb2222"]},
+    )
+    assert json.loads(cell.path("commits.json").read_text()) == metrics["commit"][1]
+
+
 def test_sigterm_stops_a_cell_as_ctrl_c_does(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -462,6 +501,34 @@ def test_sigterm_on_a_run_stops_its_cell_as_ctrl_c_does(
     finally:
         signal.signal(signal.SIGTERM, before)
     assert marker.read_text() == "interrupted"
+
+
+def test_a_local_cell_gets_a_temporary_directory_removed_after_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    marker = tmp_path / "cell_saw"
+    child = (
+        "import pathlib, tempfile\n"
+        "d = pathlib.Path(tempfile.mkdtemp())\n"
+        "(d / 'template.py').write_text('x = 1')\n"
+        f"pathlib.Path({str(marker)!r}).write_text(str(d))\n"
+    )
+    real_popen = subprocess.Popen
+    envs: list[dict[str, str]] = []
+
+    def popen(args: list[str], **kwargs: Any) -> subprocess.Popen:
+        envs.append(kwargs["env"])
+        return real_popen([sys.executable, "-c", child], **kwargs)
+
+    monkeypatch.setattr(runner.subprocess, "Popen", popen)
+    monkeypatch.setattr(runner, "prepare_data", lambda cells: None)
+    cell = runner.plan_cells(SMOKE, ["main"], tmp_path / "root")[0]
+    runner.LocalLauncher().run([cell], advance=lambda c: None)
+    made = Path(marker.read_text())
+    tmp = Path(envs[0]["TMPDIR"])
+    assert made.parent == tmp
+    assert tmp.name.startswith(f"sir_pyg_{cell.spec.row}_seed{cell.spec.seed}_")
+    assert not tmp.exists()  # removed with what the cell's processes left in it
 
 
 def test_submitit_local_executor_runs_the_cells(
