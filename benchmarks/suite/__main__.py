@@ -68,6 +68,12 @@ def _parser() -> argparse.ArgumentParser:
     report.add_argument("--figures", default=None, help="figure folder (docs/figures)")
     cell = sub.add_parser("cell", help="run one cell")
     cell.add_argument("dir", help="the cell's directory (with its spec.json)")
+    cell.add_argument(
+        "--parent",
+        type=int,
+        default=None,
+        help="stop as on Ctrl-C once this process (the `run` that started the cell) is gone",
+    )
     return p
 
 
@@ -108,6 +114,8 @@ def _dispatch(args: argparse.Namespace) -> int:
     # `run` alone does not reach it)
     signal.signal(signal.SIGTERM, _interrupt)
     if args.command == "cell":
+        if args.parent is not None:
+            runner.stop_when_parent_dies(args.parent)
         runner.execute_cell(Path(args.dir))
         return 0
     profile = profiles.get_profile(args.profile)

@@ -19,6 +19,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator, Sequence
@@ -516,6 +517,31 @@ def _removed(path: str) -> Iterator[None]:
         shutil.rmtree(path, ignore_errors=True)
 
 
+def stop_when_parent_dies(parent: int, interval: float = 1.0) -> threading.Thread:
+    """Send this process SIGTERM (which the suite's command takes as Ctrl-C: the cell
+    records "interrupted", keeps its last checkpoint and stops its training) once process
+    ``parent`` is no longer its parent. A cell runs in its own session, so a ``run`` killed
+    by a signal it cannot handle (SIGKILL, the out-of-memory killer) would otherwise leave
+    the cell running on, writing into a directory a rerun then uses.
+
+    Args:
+        parent (int): the process id of the ``run`` that started this cell.
+        interval (float, optional): seconds between two looks at the parent.
+            (default: :obj:`1.0`)
+    """
+    if interval <= 0:
+        raise ValueError(f"interval must be positive, got {interval}")
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(interval)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    thread = threading.Thread(target=watch, name=f"parent-{parent}-watch", daemon=True)
+    thread.start()
+    return thread
+
+
 class LocalLauncher:
     """Runs the cells one after another, each in a child process of this machine. Before a
     cell starts, the data stages of its row run (:func:`prepare_data`: demos, encoders,
@@ -538,7 +564,8 @@ class LocalLauncher:
             tmp = tempfile.mkdtemp(prefix=f"sir_pyg_{cell.spec.row}_seed{cell.spec.seed}_")
             with open(cell.path("cell.log"), "ab") as log, _removed(tmp):
                 proc = subprocess.Popen(
-                    [sys.executable, "-m", "benchmarks.suite", "cell", str(cell.dir)],
+                    [sys.executable, "-m", "benchmarks.suite", "cell", str(cell.dir),
+                     "--parent", str(os.getpid())],
                     cwd=REPO, env={**_child_env(), "TMPDIR": tmp}, stdout=log,
                     stderr=subprocess.STDOUT, start_new_session=True,
                 )  # fmt: skip

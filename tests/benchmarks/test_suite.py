@@ -531,6 +531,77 @@ def test_a_local_cell_gets_a_temporary_directory_removed_after_it(
     assert not tmp.exists()  # removed with what the cell's processes left in it
 
 
+def test_a_cell_whose_run_is_killed_stops_as_on_ctrl_c(tmp_path: Path) -> None:
+    """SIGKILL cannot be handed on: the cell (in its own session) sees its parent gone and
+    stops through the same SIGTERM path as a `kill`."""
+    marker = tmp_path / "cell_saw"
+    child = (
+        "import pathlib, signal, sys, time\n"
+        f"sys.path.insert(0, {str(REPO)!r})\n"
+        "from benchmarks.suite import runner\n"
+        f"out = pathlib.Path({str(marker)!r})\n"
+        "def stop(signum, frame):\n    raise KeyboardInterrupt(signum)\n"
+        "signal.signal(signal.SIGTERM, stop)\n"
+        "parent = int(sys.argv[1])\n"
+        "runner.stop_when_parent_dies(parent, interval=0.05)\n"
+        "out.write_text('started')\n"
+        "try:\n    time.sleep(60)\nexcept KeyboardInterrupt as err:\n"
+        "    out.write_text(f'interrupted by {err}')\n"
+    )
+    # the `run` stand-in starts the cell as LocalLauncher does and is then killed
+    run = (
+        "import os, subprocess, sys, time\n"
+        f"subprocess.Popen([sys.executable, '-c', {child!r}, str(os.getpid())],"
+        " start_new_session=True)\n"
+        "time.sleep(60)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", run])
+    try:
+        deadline = time.monotonic() + 60
+        while not marker.exists() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert marker.read_text() == "started"
+    finally:
+        proc.kill()
+        proc.wait()
+    deadline = time.monotonic() + 30
+    while marker.read_text() == "started" and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert marker.read_text() == f"interrupted by {int(signal.SIGTERM)}"
+
+
+def test_local_cells_watch_the_run_that_started_them(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    argv: list[list[str]] = []
+    real_popen = subprocess.Popen
+
+    def popen(args: list[str], **kwargs: Any) -> subprocess.Popen:
+        argv.append(list(args))
+        return real_popen([sys.executable, "-c", "pass"], **kwargs)
+
+    monkeypatch.setattr(runner.subprocess, "Popen", popen)
+    monkeypatch.setattr(runner, "prepare_data", lambda cells: None)
+    cell = runner.plan_cells(SMOKE, ["main"], tmp_path / "root")[0]
+    runner.LocalLauncher().run([cell], advance=lambda c: None)
+    assert argv[0][-2:] == ["--parent", str(os.getpid())]
+
+    watch = runner.stop_when_parent_dies
+    with pytest.raises(ValueError, match="interval must be positive, got 0"):
+        watch(os.getppid(), interval=0)
+    watched: list[int] = []
+    monkeypatch.setattr(runner, "stop_when_parent_dies", watched.append)
+    monkeypatch.setattr(runner, "execute_cell", lambda d: None)
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        assert suite_main(["cell", str(cell.dir)]) == 0
+        assert watched == []  # a submitit job's cell has no `run` to watch
+        assert suite_main(["cell", str(cell.dir), "--parent", "4321"]) == 0
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert watched == [4321]
+
+
 def test_submitit_local_executor_runs_the_cells(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
