@@ -11,6 +11,8 @@ An expected error is one line ``<prog>: error: ...`` and exit status 2.
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import signal
 import sys
 from collections.abc import Sequence
@@ -74,6 +76,12 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="stop as on Ctrl-C once this process (the `run` that started the cell) is gone",
     )
+    cell.add_argument(
+        "--scratch",
+        default=None,
+        help="the cell's temporary directory, which `run` removes after the cell; the cell "
+        "removes it itself where `run` is gone (with --parent)",
+    )
     return p
 
 
@@ -116,7 +124,11 @@ def _dispatch(args: argparse.Namespace) -> int:
     if args.command == "cell":
         if args.parent is not None:
             runner.stop_when_parent_dies(args.parent)
-        runner.execute_cell(Path(args.dir))
+        try:
+            runner.execute_cell(Path(args.dir))
+        finally:
+            if args.scratch and args.parent is not None and os.getppid() != args.parent:
+                shutil.rmtree(args.scratch, ignore_errors=True)
         return 0
     profile = profiles.get_profile(args.profile)
     only = [e.strip() for e in args.only.split(",") if e.strip()] if args.only else None

@@ -11,7 +11,10 @@
 - ``rollouts.jsonl``: one record per evaluation episode (appended, resumed);
 - ``metrics.json``: the cell's results; its presence marks the cell done;
 - ``failed.json``: the reason a try failed (removed when a retry starts);
-- ``running.json``: the process running it (pid and host), while it runs.
+- ``running.json``: the process running it (pid and host), while it runs;
+- ``fit.json``: the training process (pid, host, start time), while it runs: a cell process
+  killed by a signal it cannot handle leaves its training running, and the next try stops
+  it before starting its own.
 
 A finished cell is never recomputed; a cell whose spec changed is refused
 (:class:`CellConfigError`), never reused under another config.
@@ -44,12 +47,13 @@ CONF = REPO / "conf"
 
 CellState = Literal["done", "running", "failed", "missing"]
 
-SPEC, DONE, FAILED, RUNNING, FIT_DONE, WALL, COMMITS = (
+SPEC, DONE, FAILED, RUNNING, FIT_DONE, FIT_PROCESS, WALL, COMMITS = (
     "spec.json",
     "metrics.json",
     "failed.json",
     "running.json",
     "fit.done",
+    "fit.json",
     "wall.json",
     "commits.json",
 )

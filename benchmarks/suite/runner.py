@@ -16,6 +16,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -31,6 +32,7 @@ from benchmarks.suite.cells import (
     COMMITS,
     DONE,
     FIT_DONE,
+    FIT_PROCESS,
     REPO,
     SPEC,
     WALL,
@@ -62,6 +64,8 @@ __all__ = [
     "prepare_data",
     "run_cells",
     "select_rows",
+    "stop_orphan_fit",
+    "stop_when_parent_dies",
 ]
 
 #: The profile's demo file, relative to its run directory.
@@ -222,7 +226,78 @@ def lightning_command() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "sir_pyg"]
 
 
+def _process_start(pid: int) -> str | None:
+    """The start time of the live process ``pid`` (clock ticks after boot, from Linux's
+    ``/proc``; ``""`` on a system without it), or ``None`` where it has ended (a zombie
+    included). A process id is reused; a process id and its start time are not."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        if Path("/proc/self/stat").exists():
+            return None
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return None
+        except PermissionError:
+            pass
+        return ""
+    except OSError:
+        return None
+    # the command name (field 2) is in parentheses and may hold spaces
+    state, *fields = stat.rsplit(")", 1)[1].split()
+    return None if state in ("Z", "X") else fields[18]  # field 22, starttime
+
+
+def stop_orphan_fit(cell: Cell, grace: float = 60.0) -> int | None:
+    """Stop the training an earlier try of ``cell`` left running.
+
+    The training runs in a session of its own, so a cell process killed by a signal it
+    cannot hand on (SIGKILL, the out-of-memory killer) leaves it running, and a new try
+    would train a second time into the same checkpoint directory. The training's record
+    (``fit.json``: pid, host, start time) tells whether it still runs; it gets SIGTERM
+    (Lightning stops after the batch in progress), then SIGKILL after ``grace`` seconds.
+
+    Args:
+        cell (Cell): the cell.
+        grace (float, optional): seconds between SIGTERM and SIGKILL. (default: :obj:`60.0`)
+
+    Returns:
+        the process id stopped, or ``None``: no record, the process has ended, or it runs
+        on another machine (which this one cannot stop; its record stays).
+
+    Raises:
+        ValueError: ``fit.json`` is not such a record (the message names it).
+    """
+    path = cell.path(FIT_PROCESS)
+    if not path.exists():
+        return None
+    info = read_json(path)
+    try:
+        pid, host, start = int(info["pid"]), str(info["host"]), info["start"]
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{path}: not a training process record ({err!r}); {info!r}") from None
+    if host != socket.gethostname():
+        return None
+    if start is None or _process_start(pid) != start:
+        path.unlink(missing_ok=True)
+        return None
+    for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 30.0)):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(pid, sig)  # its own session: the group of its workers too
+        deadline = time.monotonic() + wait
+        while _process_start(pid) == start and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if _process_start(pid) != start:
+            break
+    else:
+        raise RuntimeError(f"training process {pid} of cell {cell.name} survived SIGKILL")
+    path.unlink(missing_ok=True)
+    return pid
+
+
 def _fit(cell: Cell, deadline: float) -> None:
+    stop_orphan_fit(cell)
     spec = cell.spec
     args = [a if not a.startswith("conf/") else str(REPO / a) for a in spec.fit_args]
     cmd = [*lightning_command(), "fit", *args, "--ckpt_path", "last"]
@@ -235,6 +310,8 @@ def _fit(cell: Cell, deadline: float) -> None:
             cmd, cwd=cell.root, stdout=log, stderr=subprocess.STDOUT, env=env,
             start_new_session=True,
         )  # fmt: skip
+        record = {"pid": proc.pid, "host": socket.gethostname()}
+        atomic_write_json(cell.path(FIT_PROCESS), {**record, "start": _process_start(proc.pid)})
         try:
             code = proc.wait(timeout=max(1.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
@@ -248,6 +325,9 @@ def _fit(cell: Cell, deadline: float) -> None:
             os.killpg(proc.pid, signal.SIGTERM)
             proc.wait()
             raise
+        finally:
+            if proc.poll() is not None:
+                cell.path(FIT_PROCESS).unlink(missing_ok=True)
     if code != 0:
         tail = cell.path("fit.log").read_text(errors="replace").strip().splitlines()[-15:]
         raise RuntimeError(f"lightning fit exited with {code}:\n" + "\n".join(tail))
@@ -565,7 +645,7 @@ class LocalLauncher:
             with open(cell.path("cell.log"), "ab") as log, _removed(tmp):
                 proc = subprocess.Popen(
                     [sys.executable, "-m", "benchmarks.suite", "cell", str(cell.dir),
-                     "--parent", str(os.getpid())],
+                     "--parent", str(os.getpid()), "--scratch", tmp],
                     cwd=REPO, env={**_child_env(), "TMPDIR": tmp}, stdout=log,
                     stderr=subprocess.STDOUT, start_new_session=True,
                 )  # fmt: skip
@@ -584,6 +664,12 @@ class LocalLauncher:
                         os.killpg(proc.pid, signal.SIGKILL)
                     raise
             if code != 0:
+                # a cell process killed outright leaves its children running: those in its
+                # group (evaluation workers, the segmenter's training) and its training,
+                # which has a session of its own
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(proc.pid, signal.SIGKILL)
+                stop_orphan_fit(cell)
                 _record_death(cell, code)
             advance(cell)
 

@@ -4,11 +4,13 @@ and the smoke profile end to end (slow)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -584,7 +586,8 @@ def test_local_cells_watch_the_run_that_started_them(
     monkeypatch.setattr(runner, "prepare_data", lambda cells: None)
     cell = runner.plan_cells(SMOKE, ["main"], tmp_path / "root")[0]
     runner.LocalLauncher().run([cell], advance=lambda c: None)
-    assert argv[0][-2:] == ["--parent", str(os.getpid())]
+    assert argv[0][-4:-2] == ["--parent", str(os.getpid())]
+    assert argv[0][-2] == "--scratch" and Path(argv[0][-1]).name.startswith("sir_pyg_")
 
     watch = runner.stop_when_parent_dies
     with pytest.raises(ValueError, match="interval must be positive, got 0"):
@@ -600,6 +603,154 @@ def test_local_cells_watch_the_run_that_started_them(
     finally:
         signal.signal(signal.SIGTERM, before)
     assert watched == [4321]
+
+
+def test_a_cell_removes_its_scratch_directory_where_its_run_is_gone(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cell = _cell(tmp_path / "root")
+    monkeypatch.setattr(runner, "stop_when_parent_dies", lambda parent: None)
+    monkeypatch.setattr(runner, "execute_cell", lambda d: None)
+    scratch = tmp_path / "scratch"
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        for parent, kept in ((os.getppid(), True), (4321, False)):
+            scratch.mkdir(exist_ok=True)
+            (scratch / "template.py").write_text("x = 1")
+            args = ["cell", str(cell.dir), "--parent", str(parent), "--scratch", str(scratch)]
+            assert suite_main(args) == 0
+            assert scratch.exists() is kept, parent  # `run` alive: it removes the directory
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+def _sleeper(ignore_sigterm: bool = False) -> subprocess.Popen:
+    """A stand-in for a cell's training: a process in a session of its own."""
+    code = "import signal, time\n"
+    if ignore_sigterm:
+        code += "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+    code += "print('up', flush=True)\ntime.sleep(120)\n"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, start_new_session=True
+    )
+    assert proc.stdout is not None and proc.stdout.readline() == b"up\n"
+    return proc
+
+
+def _record_fit(cell: Cell, pid: int, **change: Any) -> None:
+    record = {"pid": pid, "host": socket.gethostname(), "start": runner._process_start(pid)}
+    atomic_write_json(cell.path("fit.json"), {**record, **change})
+
+
+def test_a_new_try_stops_the_training_an_earlier_try_left_running(tmp_path: Path) -> None:
+    cell = _cell(tmp_path)
+    cell.dir.mkdir(parents=True)
+    assert runner.stop_orphan_fit(cell) is None  # no record
+    for ignore_sigterm, signum in ((False, signal.SIGTERM), (True, signal.SIGKILL)):
+        proc = _sleeper(ignore_sigterm)
+        try:
+            _record_fit(cell, proc.pid)
+            assert runner.stop_orphan_fit(cell, grace=0.5) == proc.pid
+            assert proc.wait(timeout=10) == -signum
+            assert not cell.path("fit.json").exists()
+        finally:
+            proc.kill()
+            proc.wait()
+
+
+def test_a_training_record_stops_only_the_process_it_names(tmp_path: Path) -> None:
+    cell = _cell(tmp_path)
+    cell.dir.mkdir(parents=True)
+    proc = _sleeper()
+    try:
+        # the same pid with another start time: the id was reused, the training has ended
+        _record_fit(cell, proc.pid, start="1")
+        assert runner.stop_orphan_fit(cell, grace=0.5) is None
+        assert not cell.path("fit.json").exists()
+        # another machine's training cannot be stopped from here; its record stays
+        _record_fit(cell, proc.pid, host="another-host")
+        assert runner.stop_orphan_fit(cell, grace=0.5) is None
+        assert cell.path("fit.json").exists()
+        assert proc.poll() is None
+    finally:
+        proc.kill()
+        proc.wait()
+    _record_fit(cell, proc.pid)  # reaped: no start time
+    assert runner.stop_orphan_fit(cell) is None and not cell.path("fit.json").exists()
+    atomic_write_json(cell.path("fit.json"), {"pid": "twelve"})
+    with pytest.raises(ValueError, match=r"fit\.json: not a training process record"):
+        runner.stop_orphan_fit(cell)
+
+
+def test_a_training_is_recorded_while_it_runs(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cell = _cell(tmp_path)
+    cell.dir.mkdir(parents=True)
+    seen = tmp_path / "seen"
+    fit = (
+        "import json, os, pathlib, sys\n"
+        f"record = json.loads(pathlib.Path({str(cell.path('fit.json'))!r}).read_text())\n"
+        f"pathlib.Path({str(seen)!r}).write_text(json.dumps(record['pid'] == os.getpid()))\n"
+    )
+    monkeypatch.setattr(runner, "lightning_command", lambda: [sys.executable, "-c", fit])
+    orphan = _sleeper()
+    try:
+        _record_fit(cell, orphan.pid)
+        runner._fit(cell, time.monotonic() + 60)
+        assert orphan.wait(timeout=10) == -signal.SIGTERM  # stopped before the new training
+    finally:
+        orphan.kill()
+        orphan.wait()
+    assert json.loads(seen.read_text()) is True
+    assert cell.path("fit.done").exists() and not cell.path("fit.json").exists()
+
+
+def test_a_cell_killed_outright_has_its_training_stopped(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The cell process starts a training in its own session (recorded) and a worker in
+    its group, and dies of SIGKILL; the launcher stops both before the next cell."""
+    pid_file = tmp_path / "fit_pid"
+    sleeper = "import time; time.sleep(120)"
+    child = (
+        "import json, os, pathlib, signal, socket, subprocess, sys\n"
+        f"sys.path.insert(0, {str(REPO)!r})\n"
+        "from benchmarks.suite import runner\n"
+        "from benchmarks.suite.cells import atomic_write_json\n"
+        f"proc = subprocess.Popen([sys.executable, '-c', {sleeper!r}], start_new_session=True)\n"
+        "cell_dir = pathlib.Path(sys.argv[1])\n"
+        "atomic_write_json(cell_dir / 'fit.json', {'pid': proc.pid, 'host': socket.gethostname(),"
+        " 'start': runner._process_start(proc.pid)})\n"
+        f"worker = subprocess.Popen([sys.executable, '-c', {sleeper!r}])\n"
+        f"pathlib.Path({str(pid_file)!r}).write_text(f'{{proc.pid}} {{worker.pid}}')\n"
+        "os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    real_popen = subprocess.Popen
+
+    def popen(args: list[str], **kwargs: Any) -> subprocess.Popen:
+        return real_popen([sys.executable, "-c", child, args[4]], **kwargs)
+
+    monkeypatch.setattr(runner.subprocess, "Popen", popen)
+    monkeypatch.setattr(runner, "prepare_data", lambda cells: None)
+    cell = runner.plan_cells(SMOKE, ["main"], tmp_path / "root")[0]
+    try:
+        runner.LocalLauncher().run([cell], advance=lambda c: None)
+        fit, worker = map(int, pid_file.read_text().split())
+        deadline = time.monotonic() + 10  # the worker's SIGKILL is not waited for
+        while runner._process_start(worker) is not None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        # both stopped (an unreaped zombie counts)
+        assert runner._process_start(fit) is None and runner._process_start(worker) is None
+    finally:
+        if pid_file.exists():
+            for pid in map(int, pid_file.read_text().split()):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
+    failure = cell.failure()
+    assert failure is not None and failure["stage"] == "cell"
+    assert f"ended with {-signal.SIGKILL}" in failure["reason"]
+    assert not cell.path("fit.json").exists()
 
 
 def test_submitit_local_executor_runs_the_cells(
@@ -802,7 +953,7 @@ def test_local_launcher_prepares_each_rows_data_before_its_cell(
 
     class Proc:
         def __init__(self, cmd: list[str], **kwargs: object) -> None:
-            cell = next(c for c in cells if str(c.dir) == cmd[-1])
+            cell = next(c for c in cells if str(c.dir) == cmd[4])
             order.append(f"cell {cell.name}")
             atomic_write_json(cell.path("metrics.json"), fake_metrics(cell.spec))
 
