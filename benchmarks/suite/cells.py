@@ -39,6 +39,7 @@ __all__ = [
     "CellSpec",
     "CellState",
     "atomic_write_json",
+    "process_start",
     "read_json",
 ]
 
@@ -203,6 +204,23 @@ def _pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def process_start(pid: int) -> str | None:
+    """The start time of the live process ``pid`` (clock ticks after boot, from Linux's
+    ``/proc``; ``""`` on a system without it), or ``None`` where it has ended (a zombie
+    included). A process id is reused; a process id and its start time are not."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        if Path("/proc/self/stat").exists():
+            return None
+        return "" if _pid_alive(pid) else None
+    except OSError:
+        return None
+    # the command name (field 2) is in parentheses and may hold spaces
+    state, *fields = stat.rsplit(")", 1)[1].split()
+    return None if state in ("Z", "X") else fields[18]  # field 22, starttime
 
 
 class Cell:

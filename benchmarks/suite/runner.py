@@ -40,6 +40,7 @@ from benchmarks.suite.cells import (
     CellSpec,
     atomic_write_json,
     config_digests,
+    process_start,
     read_json,
 )
 from benchmarks.suite.profiles import (
@@ -226,34 +227,11 @@ def lightning_command() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "sir_pyg"]
 
 
-def _process_start(pid: int) -> str | None:
-    """The start time of the live process ``pid`` (clock ticks after boot, from Linux's
-    ``/proc``; ``""`` on a system without it), or ``None`` where it has ended (a zombie
-    included). A process id is reused; a process id and its start time are not."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except FileNotFoundError:
-        if Path("/proc/self/stat").exists():
-            return None
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return None
-        except PermissionError:
-            pass
-        return ""
-    except OSError:
-        return None
-    # the command name (field 2) is in parentheses and may hold spaces
-    state, *fields = stat.rsplit(")", 1)[1].split()
-    return None if state in ("Z", "X") else fields[18]  # field 22, starttime
-
-
 def stop_orphan_fit(cell: Cell, grace: float = 60.0) -> int | None:
     """Stop the training an earlier try of ``cell`` left running.
 
-    The training runs in a session of its own, so a cell process killed by a signal it
-    cannot hand on (SIGKILL, the out-of-memory killer) leaves it running, and a new try
+    The training is started with ``setsid`` (a process group of its own), so a cell process
+    killed by a signal it cannot hand on (SIGKILL, the out-of-memory killer) leaves it running, and a new try
     would train a second time into the same checkpoint directory. The training's record
     (``fit.json``: pid, host, start time) tells whether it still runs; it gets SIGTERM
     (Lightning stops after the batch in progress), then SIGKILL after ``grace`` seconds.
@@ -279,16 +257,16 @@ def stop_orphan_fit(cell: Cell, grace: float = 60.0) -> int | None:
         raise ValueError(f"{path}: not a training process record ({err!r}); {info!r}") from None
     if host != socket.gethostname():
         return None
-    if start is None or _process_start(pid) != start:
+    if start is None or process_start(pid) != start:
         path.unlink(missing_ok=True)
         return None
     for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 30.0)):
         with contextlib.suppress(ProcessLookupError):
-            os.killpg(pid, sig)  # its own session: the group of its workers too
+            os.killpg(pid, sig)  # its group: its data-loader workers too
         deadline = time.monotonic() + wait
-        while _process_start(pid) == start and time.monotonic() < deadline:
+        while (running := process_start(pid) == start) and time.monotonic() < deadline:
             time.sleep(0.05)
-        if _process_start(pid) != start:
+        if not running:
             break
     else:
         raise RuntimeError(f"training process {pid} of cell {cell.name} survived SIGKILL")
@@ -310,8 +288,10 @@ def _fit(cell: Cell, deadline: float) -> None:
             cmd, cwd=cell.root, stdout=log, stderr=subprocess.STDOUT, env=env,
             start_new_session=True,
         )  # fmt: skip
-        record = {"pid": proc.pid, "host": socket.gethostname()}
-        atomic_write_json(cell.path(FIT_PROCESS), {**record, "start": _process_start(proc.pid)})
+        atomic_write_json(
+            cell.path(FIT_PROCESS),
+            {"pid": proc.pid, "host": socket.gethostname(), "start": process_start(proc.pid)},
+        )
         try:
             code = proc.wait(timeout=max(1.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
@@ -600,7 +580,7 @@ def _removed(path: str) -> Iterator[None]:
 def stop_when_parent_dies(parent: int, interval: float = 1.0) -> threading.Thread:
     """Send this process SIGTERM (which the suite's command takes as Ctrl-C: the cell
     records "interrupted", keeps its last checkpoint and stops its training) once process
-    ``parent`` is no longer its parent. A cell runs in its own session, so a ``run`` killed
+    ``parent`` is no longer its parent. A cell runs in a process group of its own, so a ``run`` killed
     by a signal it cannot handle (SIGKILL, the out-of-memory killer) would otherwise leave
     the cell running on, writing into a directory a rerun then uses.
 
@@ -666,7 +646,7 @@ class LocalLauncher:
             if code != 0:
                 # a cell process killed outright leaves its children running: those in its
                 # group (evaluation workers, the segmenter's training) and its training,
-                # which has a session of its own
+                # which has a group of its own
                 with contextlib.suppress(ProcessLookupError, PermissionError):
                     os.killpg(proc.pid, signal.SIGKILL)
                 stop_orphan_fit(cell)

@@ -30,7 +30,13 @@ from suite_fakes import fake_execute, fake_metrics  # noqa: E402
 from benchmarks.suite import profiles, report, runner  # noqa: E402
 from benchmarks.suite.__main__ import main as suite_main  # noqa: E402
 from benchmarks.suite.__main__ import status_table  # noqa: E402
-from benchmarks.suite.cells import Cell, CellConfigError, CellSpec, atomic_write_json  # noqa: E402
+from benchmarks.suite.cells import (  # noqa: E402
+    Cell,
+    CellConfigError,
+    CellSpec,
+    atomic_write_json,
+    process_start,
+)
 from sir_pyg.envs.tasks import TASKS  # noqa: E402
 from sir_pyg.statistics import pooled_wilson  # noqa: E402
 
@@ -638,7 +644,7 @@ def _sleeper(ignore_sigterm: bool = False) -> subprocess.Popen:
 
 
 def _record_fit(cell: Cell, pid: int, **change: Any) -> None:
-    record = {"pid": pid, "host": socket.gethostname(), "start": runner._process_start(pid)}
+    record = {"pid": pid, "host": socket.gethostname(), "start": process_start(pid)}
     atomic_write_json(cell.path("fit.json"), {**record, **change})
 
 
@@ -716,12 +722,11 @@ def test_a_cell_killed_outright_has_its_training_stopped(
     child = (
         "import json, os, pathlib, signal, socket, subprocess, sys\n"
         f"sys.path.insert(0, {str(REPO)!r})\n"
-        "from benchmarks.suite import runner\n"
-        "from benchmarks.suite.cells import atomic_write_json\n"
+        "from benchmarks.suite.cells import atomic_write_json, process_start\n"
         f"proc = subprocess.Popen([sys.executable, '-c', {sleeper!r}], start_new_session=True)\n"
         "cell_dir = pathlib.Path(sys.argv[1])\n"
         "atomic_write_json(cell_dir / 'fit.json', {'pid': proc.pid, 'host': socket.gethostname(),"
-        " 'start': runner._process_start(proc.pid)})\n"
+        " 'start': process_start(proc.pid)})\n"
         f"worker = subprocess.Popen([sys.executable, '-c', {sleeper!r}])\n"
         f"pathlib.Path({str(pid_file)!r}).write_text(f'{{proc.pid}} {{worker.pid}}')\n"
         "os.kill(os.getpid(), signal.SIGKILL)\n"
@@ -738,10 +743,10 @@ def test_a_cell_killed_outright_has_its_training_stopped(
         runner.LocalLauncher().run([cell], advance=lambda c: None)
         fit, worker = map(int, pid_file.read_text().split())
         deadline = time.monotonic() + 10  # the worker's SIGKILL is not waited for
-        while runner._process_start(worker) is not None and time.monotonic() < deadline:
+        while process_start(worker) is not None and time.monotonic() < deadline:
             time.sleep(0.05)
         # both stopped (an unreaped zombie counts)
-        assert runner._process_start(fit) is None and runner._process_start(worker) is None
+        assert process_start(fit) is None and process_start(worker) is None
     finally:
         if pid_file.exists():
             for pid in map(int, pid_file.read_text().split()):
