@@ -230,11 +230,12 @@ def lightning_command() -> list[str]:
 def stop_orphan_fit(cell: Cell, grace: float = 60.0) -> int | None:
     """Stop the training an earlier try of ``cell`` left running.
 
-    The training is started with ``setsid`` (a process group of its own), so a cell process
-    killed by a signal it cannot hand on (SIGKILL, the out-of-memory killer) leaves it running, and a new try
-    would train a second time into the same checkpoint directory. The training's record
-    (``fit.json``: pid, host, start time) tells whether it still runs; it gets SIGTERM
-    (Lightning stops after the batch in progress), then SIGKILL after ``grace`` seconds.
+    The training is started with ``setsid`` (a process group of its own), so a cell
+    process killed by a signal it cannot hand on (SIGKILL, the out-of-memory killer) leaves
+    it running, and a new try would train a second time into the same checkpoint directory.
+    The training's record (``fit.json``: pid, host, start time) tells whether it still runs;
+    it gets SIGTERM (Lightning stops after the batch in progress), then SIGKILL after
+    ``grace`` seconds.
 
     Args:
         cell (Cell): the cell.
@@ -580,9 +581,9 @@ def _removed(path: str) -> Iterator[None]:
 def stop_when_parent_dies(parent: int, interval: float = 1.0) -> threading.Thread:
     """Send this process SIGTERM (which the suite's command takes as Ctrl-C: the cell
     records "interrupted", keeps its last checkpoint and stops its training) once process
-    ``parent`` is no longer its parent. A cell runs in a process group of its own, so a ``run`` killed
-    by a signal it cannot handle (SIGKILL, the out-of-memory killer) would otherwise leave
-    the cell running on, writing into a directory a rerun then uses.
+    ``parent`` is no longer its parent. A cell runs in a process group of its own, so a
+    ``run`` killed by a signal it cannot handle (SIGKILL, the out-of-memory killer) would
+    otherwise leave the cell running on, writing into a directory a rerun then uses.
 
     Args:
         parent (int): the process id of the ``run`` that started this cell.
